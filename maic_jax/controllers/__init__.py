@@ -1,0 +1,43 @@
+"""Controller registry: name -> :class:`~maic_jax.types.Controller`.
+
+Every controller module exposes ``default_params()``, ``init``, ``step`` and optionally
+``readout``, ``validate_params`` and ``SENSES``. A registry entry names the module and the
+params factory, so a variant (e.g. an ablation) is a preset, not a copy.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from maic_jax.types import Controller, no_readout
+
+#: name -> (module, params factory)
+REGISTRY: dict[str, tuple[str, str]] = {
+    "ic": ("maic_jax.controllers.impedance", "default_params"),
+}
+
+
+def register(name: str, module: str, params_factory: str = "default_params") -> None:
+    """Add a controller to the registry (used by later modules and by users)."""
+    REGISTRY[name] = (module, params_factory)
+
+
+def names() -> list[str]:
+    return list(REGISTRY)
+
+
+def get(name: str) -> Controller:
+    """The controller registered under ``name``."""
+    if name not in REGISTRY:
+        raise ValueError(f"unknown controller {name!r}; choose from {', '.join(REGISTRY)}")
+    module_name, factory = REGISTRY[name]
+    mod = importlib.import_module(module_name)
+    return Controller(
+        name=name,
+        default_params=getattr(mod, factory),
+        init=mod.init,
+        step=mod.step,
+        readout=getattr(mod, "readout", no_readout),
+        senses=tuple(getattr(mod, "SENSES", ())),
+        validate=getattr(mod, "validate_params", None),
+    )

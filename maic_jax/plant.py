@@ -1,0 +1,280 @@
+"""The plant: a simulated Panda behind an FCI-like torque interface, batched in MJX.
+
+One control tick (1 ms, the model timestep)::
+
+    tau_cmd  --(non-finite -> 0, flagged)--> clip(+-TAU_MAX) --> rate limit (1000 Nm/s)
+             --> ctrl of the 7 motors;  + gravity compensation of the *nominal* arm
+                 (``gravcomp`` on the arm bodies; a payload gets none)
+             + joint friction tau_f(dq) (Gaz et al., optional, unknown to controllers)
+             + elastic band and pushes (scenario disturbances)  --> mjx.step
+
+Gaz et al. friction per joint (the torque friction opposes motion with)::
+
+    tau_f(dq) = FI1 / (1 + exp(-FI2 (dq + FI3))) - FI1 / (1 + exp(-FI2 FI3))
+
+Everything is a pure function of ``(model, disturbance, state, ...)``: ``model`` is the
+``mjx.Model`` (batched for domain randomisation), ``disturbance`` a per-arm pytree of
+scenario parameters (see :mod:`maic_jax.scenarios`), ``state`` a :class:`PlantState`.
+The band force uses body poses of the previous tick (1 ms lag, as any sensor-driven force).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from jaxtyping import Array, Float
+from mujoco import mjx
+
+from maic_jax import kinematics, panda
+from maic_jax.types import Obs
+
+#: A joint this far past its range (rad) marks the arm as over its limits.
+LIMIT_TOLERANCE = 0.02
+
+
+class Disturbance(NamedTuple):
+    """Per-arm scenario parameters (all present in every scenario; zeros mean "off").
+
+    friction: () scale of the Gaz friction (1 = identified values, 0 = none).
+    noise_std: () std (rad) of additive Gaussian noise on each joint-position reading.
+    band_k, band_rest, band_max: () elastic band stiffness (N/m), rest length (m) and
+        tension bound (N), link1 -> link7.
+    push_t0, push_t1: (P,) push start and end times (s).
+    push_force: (P, 3) push force (N, world frame) at the link's centre of mass.
+    push_body: (P,) int body id that each push acts on.
+    """
+
+    friction: Array
+    noise_std: Array
+    band_k: Array
+    band_rest: Array
+    band_max: Array
+    push_t0: Array
+    push_t1: Array
+    push_force: Array
+    push_body: Array
+
+
+def no_disturbance(n_pushes: int = 4, dtype=jnp.float32) -> Disturbance:
+    """A disturbance that changes nothing (the vanilla plant without friction)."""
+    z = jnp.zeros((), dtype)
+    return Disturbance(
+        friction=z,
+        noise_std=z,
+        band_k=z,
+        band_rest=z,
+        band_max=z,
+        push_t0=jnp.zeros((n_pushes,), dtype),
+        push_t1=jnp.zeros((n_pushes,), dtype),
+        push_force=jnp.zeros((n_pushes, 3), dtype),
+        push_body=jnp.ones((n_pushes,), jnp.int32),
+    )
+
+
+@struct.dataclass
+class PlantState:
+    """Traced state of one arm.
+
+    data: the MJX data. tau: (7,) torque applied last tick (after clip and rate limit).
+    tick: int step counter. key: PRNG key for sensor noise.
+    n_bad_torque: ticks whose commanded torque was non-finite (replaced by zero).
+    over_limit: a joint went past its range (+ LIMIT_TOLERANCE) at some tick.
+    diverged: the simulation state became non-finite at some tick.
+    """
+
+    data: mjx.Data
+    tau: Array
+    tick: Array
+    key: Array
+    n_bad_torque: Array
+    over_limit: Array
+    diverged: Array
+
+
+@dataclass(frozen=True)
+class Plant:
+    """Static description of a plant: the C model, its MJX copy and a few ids."""
+
+    mj_model: mujoco.MjModel
+    model: mjx.Model
+    band_body_a: int
+    band_body_b: int
+    band_point_a: tuple[float, float, float]
+    band_point_b: tuple[float, float, float]
+
+    @property
+    def dt(self) -> float:
+        return float(self.mj_model.opt.timestep)
+
+    @property
+    def nq(self) -> int:
+        return int(self.mj_model.nq)
+
+    @property
+    def nv(self) -> int:
+        return int(self.mj_model.nv)
+
+
+#: Band attachment points: on link1 (outside the column, shoulder height) and on the
+#: link7 axis; the paper's band links the first link to the last one.
+BAND_POINT_LINK1 = (0.0, 0.08, -0.1)
+BAND_POINT_LINK7 = (0.0, 0.0, 0.05)
+
+
+def make_plant(mj_model: mujoco.MjModel | None = None) -> Plant:
+    """Wrap a C model (default: the bundled Panda) for MJX stepping."""
+    mj_model = panda.mj_model() if mj_model is None else mj_model
+    if mj_model.nu != panda.N_JOINTS:
+        raise ValueError(f"plant model must have 7 actuators, has {mj_model.nu}")
+    model = mjx.put_model(mj_model)
+    return Plant(
+        mj_model=mj_model,
+        model=model,
+        band_body_a=mj_model.body("link1").id,
+        band_body_b=mj_model.body("link7").id,
+        band_point_a=BAND_POINT_LINK1,
+        band_point_b=BAND_POINT_LINK7,
+    )
+
+
+def init(plant: Plant, model: mjx.Model, q0: Float[Array, "7"], key: Array, dq0=None) -> PlantState:
+    """State at rest (or at ``dq0``) in joint configuration ``q0``; extra DOFs at zero."""
+    dtype = model.opt.timestep.dtype
+    qpos = jnp.zeros((plant.nq,), dtype).at[: panda.N_JOINTS].set(q0)
+    qvel = jnp.zeros((plant.nv,), dtype)
+    if dq0 is not None:
+        qvel = qvel.at[: panda.N_JOINTS].set(dq0)
+    data = mjx.make_data(model).replace(qpos=qpos, qvel=qvel)
+    data = mjx.forward(model, data)
+    return PlantState(
+        data=data,
+        tau=jnp.zeros((panda.N_JOINTS,), dtype),
+        tick=jnp.zeros((), jnp.int32),
+        key=key,
+        n_bad_torque=jnp.zeros((), jnp.int32),
+        over_limit=jnp.zeros((), bool),
+        diverged=jnp.zeros((), bool),
+    )
+
+
+def friction_torque(dq: Float[Array, "7"]) -> Float[Array, "7"]:
+    """Gaz et al. friction torque (Nm) at joint velocity dq (zero at rest)."""
+    fi1, fi2, fi3 = (jnp.asarray(c, dq.dtype) for c in panda.FRICTION_FI)
+    return fi1 / (1 + jnp.exp(-fi2 * (dq + fi3))) - fi1 / (1 + jnp.exp(-fi2 * fi3))
+
+
+def _point_world(data: mjx.Data, body: int, local) -> Array:
+    return data.xpos[body] + data.xmat[body] @ jnp.asarray(local, data.xpos.dtype)
+
+
+def band_force(plant: Plant, dist: Disturbance, data: mjx.Data):
+    """Band: tension T = min(k max(L - L0, 0), T_max) along the segment a -> b.
+
+    Returns (xfrc (nbody, 6) on the two bodies, tension ()).
+    """
+    pa = _point_world(data, plant.band_body_a, plant.band_point_a)
+    pb = _point_world(data, plant.band_body_b, plant.band_point_b)
+    delta = pb - pa
+    length = jnp.sqrt(jnp.sum(delta**2) + 1e-12)
+    tension = jnp.minimum(dist.band_k * jnp.maximum(length - dist.band_rest, 0.0), dist.band_max)
+    f_b = -tension * delta / length  # pulls b toward a
+    xfrc = jnp.zeros_like(data.xfrc_applied)
+    # xfrc_applied acts at the body's centre of mass: add the moment of the offset.
+    for body, point, f in ((plant.band_body_b, pb, f_b), (plant.band_body_a, pa, -f_b)):
+        torque = jnp.cross(point - data.xipos[body], f)
+        xfrc = xfrc.at[body].add(jnp.concatenate([f, torque]))
+    return xfrc, tension
+
+
+def push_force(dist: Disturbance, t: Array, nbody: int, dtype) -> Array:
+    """Sum of the pushes active at time t as xfrc (nbody, 6); active iff t0 <= t < t1."""
+    active = (t >= dist.push_t0) & (t < dist.push_t1)
+    forces = jnp.where(active[:, None], dist.push_force, 0.0).astype(dtype)
+    onehot = jax.nn.one_hot(dist.push_body, nbody, dtype=dtype)  # (P, nbody)
+    f_body = onehot.T @ forces  # (nbody, 3)
+    return jnp.concatenate([f_body, jnp.zeros_like(f_body)], axis=1)
+
+
+def step(
+    plant: Plant, model: mjx.Model, dist: Disturbance, state: PlantState, tau_cmd: Array
+) -> PlantState:
+    """Advance one tick under commanded torque ``tau_cmd`` (7,) Nm (on top of gravity)."""
+    data = state.data
+    dtype = data.qpos.dtype
+    n = panda.N_JOINTS
+    tau_cmd = jnp.asarray(tau_cmd, dtype)
+    finite = jnp.all(jnp.isfinite(tau_cmd))
+    tau_cmd = jnp.where(finite, tau_cmd, 0.0)
+    tau_max = jnp.asarray(panda.TAU_MAX, dtype)
+    tau_cmd = jnp.clip(tau_cmd, -tau_max, tau_max)
+    max_delta = panda.TAU_RATE_MAX * model.opt.timestep
+    tau = state.tau + jnp.clip(tau_cmd - state.tau, -max_delta, max_delta)
+
+    t = state.tick.astype(dtype) * model.opt.timestep
+    qfrc = jnp.zeros((plant.nv,), dtype)
+    qfrc = qfrc.at[:n].set(-dist.friction * friction_torque(data.qvel[:n]))
+    band_xfrc, _ = band_force(plant, dist, data)
+    xfrc = band_xfrc + push_force(dist, t, data.xfrc_applied.shape[0], dtype)
+    data = data.replace(ctrl=tau, qfrc_applied=qfrc, xfrc_applied=xfrc)
+    new = mjx.step(model, data)
+
+    ok = jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
+    # Never carry a non-finite state forward: hold the last finite one and flag it.
+    # (Only the integrated state; the derived fields are recomputed next tick.)
+    new = new.replace(
+        qpos=jnp.where(ok, new.qpos, data.qpos), qvel=jnp.where(ok, new.qvel, data.qvel)
+    )
+    q = new.qpos[:n]
+    tol = LIMIT_TOLERANCE
+    over = jnp.any(q < panda.Q_MIN - tol) | jnp.any(q > panda.Q_MAX + tol)
+    return PlantState(
+        data=new,
+        tau=tau,
+        tick=state.tick + 1,
+        key=state.key,
+        n_bad_torque=state.n_bad_torque + (~finite).astype(jnp.int32),
+        over_limit=state.over_limit | over,
+        diverged=state.diverged | ~ok,
+    )
+
+
+def observe(dist: Disturbance, state: PlantState, senses: tuple[str, ...] = (), camera=None) -> Obs:
+    """Readings of one arm: q (+ noise), dq, and the optional senses asked for.
+
+    ``"ee"``: flange position from the true joint angles (an external position sensor,
+    not corrupted by the joint noise). ``"image"``: ``camera(q_true)`` (a callable that
+    renders in the loop, see :mod:`maic_jax.senses.camera`).
+    """
+    n = panda.N_JOINTS
+    q_true = state.data.qpos[:n]
+    noise_key = jax.random.fold_in(state.key, state.tick)
+    noise = jax.random.normal(noise_key, (n,), q_true.dtype)
+    q = q_true + dist.noise_std * noise
+    dq = state.data.qvel[:n]
+    ee = kinematics.flange_position(q_true) if "ee" in senses else None
+    image = None
+    if "image" in senses:
+        if camera is None:
+            raise ValueError("the controller needs images: pass a camera to the rollout")
+        image = camera(q_true)
+    return Obs(q=q, dq=dq, ee=ee, image=image)
+
+
+def true_state(state: PlantState) -> tuple[Array, Array]:
+    """Noise-free (q, dq) of the arm."""
+    n = panda.N_JOINTS
+    return state.data.qpos[:n], state.data.qvel[:n]
+
+
+def gravity_torque(mj_model: mujoco.MjModel, q: np.ndarray) -> np.ndarray:
+    """Gravity torque of a C model at q (numpy; for tests and the C MuJoCo baseline)."""
+    d = mujoco.MjData(mj_model)
+    d.qpos[: len(q)] = q
+    mujoco.mj_forward(mj_model, d)
+    return d.qfrc_bias[: panda.N_JOINTS].copy()
