@@ -220,7 +220,7 @@ ARM_BODIES = tuple(range(1, 8))
 
 
 def randomize_model(
-    model: mjx.Model, key: jax.Array, mismatch: ModelMismatch = ModelMismatch()
+    model: mjx.Model, key: jax.Array, mismatch: ModelMismatch | None = None
 ) -> mjx.Model:
     """Domain randomisation ``(model, key) -> model``: link masses and armature scaled.
 
@@ -228,6 +228,7 @@ def randomize_model(
     arm body becomes nominal / actual mass, so the compensated force is the nominal one.
     Use with ``jax.vmap(randomize_model, in_axes=(None, 0))`` and :func:`model_in_axes`.
     """
+    mismatch = ModelMismatch() if mismatch is None else mismatch
     k_m, k_a = jax.random.split(key)
     ids = jnp.asarray(ARM_BODIES)
     scale = 1.0 + mismatch.mass * jax.random.uniform(k_m, (len(ARM_BODIES),), minval=-1, maxval=1)

@@ -14,6 +14,13 @@ from maic_jax.types import Controller, no_readout
 #: name -> (module, params factory)
 REGISTRY: dict[str, tuple[str, str]] = {
     "ic": ("maic_jax.controllers.impedance", "default_params"),
+    "aic": ("maic_jax.controllers.aic", "default_params"),
+    "uaic": ("maic_jax.controllers.uaic", "default_params"),
+    "maic-gp": ("maic_jax.controllers.maic_gp", "default_params"),
+    "maic-gp-ablated": ("maic_jax.controllers.maic_gp", "ablated_params"),
+    "maic-vae": ("maic_jax.controllers.maic_vae", "default_params"),
+    "maic-vae-ablated": ("maic_jax.controllers.maic_vae", "ablated_params"),
+    "mpc": ("maic_jax.controllers.mpc", "default_params"),
 }
 
 
@@ -22,8 +29,13 @@ def register(name: str, module: str, params_factory: str = "default_params") -> 
     REGISTRY[name] = (module, params_factory)
 
 
-def names() -> list[str]:
-    return list(REGISTRY)
+def names(available_only: bool = True) -> list[str]:
+    """Registered names (by default only those whose module is present)."""
+    import importlib.util
+
+    if not available_only:
+        return list(REGISTRY)
+    return [n for n, (mod, _) in REGISTRY.items() if importlib.util.find_spec(mod) is not None]
 
 
 def get(name: str) -> Controller:
