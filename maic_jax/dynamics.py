@@ -9,9 +9,12 @@ everywhere because the robot (FCI) compensates it. Equation of motion::
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
+import numpy as np
 from jaxtyping import Array, Float
 from mujoco import mjx
 
@@ -23,11 +26,11 @@ def nominal_model(x64: bool) -> mjx.Model:
     """MJX copy of the bundled Panda with gravity off (cached per precision)."""
     m = panda.mj_model()
     m.opt.gravity[:] = 0.0
-    model = mjx.put_model(m)
     dtype = jnp.float64 if x64 else jnp.float32
-    return jax.tree.map(
-        lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, model
-    )
+    cast = lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a  # noqa: E731
+    # concrete arrays even when first called inside a trace (the cache outlives it)
+    with jax.ensure_compile_time_eval():
+        return jax.tree.map(cast, mjx.put_model(m))
 
 
 def _model_for(x: Array) -> mjx.Model:
@@ -64,3 +67,193 @@ def forward_dynamics(
 ) -> Float[Array, "7"]:
     """ddq = M(q)^-1 (tau - c(q, dq)), gravity compensated by the robot."""
     return jnp.linalg.solve(mass_matrix(q), tau - coriolis(q, dq))
+
+
+# --- Serial-chain rigid-body algorithms (added for the MPC, issue 6) --------------------------
+#
+# MJX's generic pipeline costs ~0.25 ms per forward-dynamics call on the 2-core CPU (measured:
+# ``jit(rk2)`` of two calls 0.48 ms), and the MPC needs thousands of calls and their Jacobians
+# per plan. The Panda is a serial chain of 7 hinges, so the textbook world-frame recursive
+# Newton-Euler algorithm (Featherstone 2008, ch. 5) and the Jacobian form of the mass matrix
+# are a few dozen small vector ops. They are read from the same MuJoCo model and checked
+# against ``mjx.forward`` in tests/test_mpc.py.
+
+
+class Chain(NamedTuple):
+    """Static description of a serial chain of hinges, in each body's parent frame (numpy).
+
+    pos: (n, 3) body origin in its parent; rot: (n, 3, 3) body orientation in its parent;
+    axis: (n, 3) hinge axis in the body frame (through the body origin); com: (n, 3) centre
+    of mass in the body frame; mass: (n,); inertia: (n, 3, 3) about the centre of mass, body
+    frame; armature: (n,); damping: (n,); base_pos: (3,), base_rot: (3, 3) world pose of the
+    fixed parent of the first moving body.
+    """
+
+    pos: np.ndarray
+    rot: np.ndarray
+    axis: np.ndarray
+    com: np.ndarray
+    mass: np.ndarray
+    inertia: np.ndarray
+    armature: np.ndarray
+    damping: np.ndarray
+    base_pos: np.ndarray
+    base_rot: np.ndarray
+
+
+def _quat_mat(quat: np.ndarray) -> np.ndarray:
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, np.asarray(quat, dtype=float))
+    return out.reshape(3, 3)
+
+
+def chain_from_model(m: mujoco.MjModel | None = None) -> Chain:
+    """The serial chain of a MuJoCo model whose 7 hinges sit on consecutive bodies.
+
+    Default: the bare bundled Panda (the nominal model). Raises ValueError for other trees.
+    """
+    m = panda.mj_model() if m is None else m
+    n = panda.N_JOINTS
+    bodies = np.asarray(m.jnt_bodyid[:n])
+    if m.njnt < n or np.any(m.jnt_type[:n] != mujoco.mjtJoint.mjJNT_HINGE):
+        raise ValueError("chain_from_model: the first 7 joints must be hinges")
+    if np.any(m.body_parentid[bodies[1:]] != bodies[:-1]) or np.any(np.diff(bodies) != 1):
+        raise ValueError("chain_from_model: the 7 hinges must sit on a serial chain of bodies")
+    if np.any(m.body_jntnum[bodies] != 1) or np.any(np.abs(m.jnt_pos[:n]) > 0):
+        raise ValueError("chain_from_model: one hinge per body, through the body origin")
+    if m.nbody != bodies[-1] + 1:
+        raise ValueError("chain_from_model: bodies after the 7th link are not supported")
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    base = int(m.body_parentid[bodies[0]])
+    inertia = np.stack(
+        [
+            _quat_mat(m.body_iquat[b]) @ np.diag(m.body_inertia[b]) @ _quat_mat(m.body_iquat[b]).T
+            for b in bodies
+        ]
+    )
+    return Chain(
+        pos=np.array(m.body_pos[bodies]),
+        rot=np.stack([_quat_mat(m.body_quat[b]) for b in bodies]),
+        axis=np.array(m.jnt_axis[:n]),
+        com=np.array(m.body_ipos[bodies]),
+        mass=np.array(m.body_mass[bodies]),
+        inertia=inertia,
+        armature=np.array(m.dof_armature[:n]),
+        damping=np.array(m.dof_damping[:n]),
+        base_pos=np.array(d.xpos[base]),
+        base_rot=np.array(d.xmat[base]).reshape(3, 3),
+    )
+
+
+@functools.lru_cache(maxsize=1)
+def nominal_chain() -> Chain:
+    """The chain of the bare bundled Panda (numpy constants, cached)."""
+    return chain_from_model()
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def chain_kinematics(chain: Chain, q: Float[Array, "7"]):
+    """World joint axes a_i, joint anchors o_i (body origins), centres of mass x_i and
+    world inertias I_i = R_i I_i^body R_i^T. Returns (a, o, x, inertia): (n, 3) x3, (n, 3, 3).
+
+    Body i's pose T_i = T_{i-1} [R_rel,i Rot(axis_i, q_i), pos_i; 0, 1] (hinge through the
+    body origin), Rot by Rodrigues: I + sin(q) K + (1 - cos q) K^2 with K = skew(axis).
+    Only the 4x4 products are sequential; the rest is batched over the links.
+    """
+    dt = q.dtype
+    n = q.shape[0]
+    k = jnp.asarray(np.stack([_skew(a) for a in chain.axis]), dt)
+    k2 = jnp.asarray(np.stack([_skew(a) @ _skew(a) for a in chain.axis]), dt)
+    eye = jnp.eye(3, dtype=dt)
+    hinge = eye + jnp.sin(q)[:, None, None] * k + (1 - jnp.cos(q))[:, None, None] * k2
+    rel = jnp.einsum("nij,njk->nik", jnp.asarray(chain.rot, dt), hinge)
+    local = jnp.zeros((n, 4, 4), dt).at[:, :3, :3].set(rel)
+    local = local.at[:, :3, 3].set(jnp.asarray(chain.pos, dt)).at[:, 3, 3].set(1.0)
+    base = np.eye(4)
+    base[:3, :3], base[:3, 3] = chain.base_rot, chain.base_pos
+    t = jnp.asarray(base, dt)
+    poses = []
+    for i in range(n):
+        t = t @ local[i]
+        poses.append(t)
+    poses = jnp.stack(poses)
+    rot, o = poses[:, :3, :3], poses[:, :3, 3]
+    a = jnp.einsum("nij,nj->ni", rot, jnp.asarray(chain.axis, dt))
+    x = o + jnp.einsum("nij,nj->ni", rot, jnp.asarray(chain.com, dt))
+    inertia = jnp.einsum("nij,njk,nlk->nil", rot, jnp.asarray(chain.inertia, dt), rot)
+    return a, o, x, inertia
+
+
+def _jacobians(a, o, x, dtype):
+    """Centre-of-mass Jacobians: Jv[i, j] = a_j x (x_i - o_j), Jw[i, j] = a_j for j <= i."""
+    n = a.shape[0]
+    lower = jnp.tril(jnp.ones((n, n), dtype))  # [i, j] = 1 iff j <= i
+    jv = jnp.cross(a[None, :, :], x[:, None, :] - o[None, :, :]) * lower[..., None]
+    jw = a[None, :, :] * lower[..., None]
+    return jv, jw, lower
+
+
+def chain_mass_matrix(chain: Chain, q: Float[Array, "7"]) -> Float[Array, "7 7"]:
+    """M(q) = sum_i m_i Jv_i^T Jv_i + Jw_i^T I_i Jw_i + diag(armature)."""
+    a, o, x, inertia = chain_kinematics(chain, q)
+    return _mass(chain, q.dtype, *_jacobians(a, o, x, q.dtype)[:2], inertia)
+
+
+def _mass(chain: Chain, dtype, jv, jw, inertia):
+    m_lin = jnp.einsum("i,ija,ika->jk", jnp.asarray(chain.mass, dtype), jv, jv)
+    m_ang = jnp.einsum("ija,iab,ikb->jk", jw, inertia, jw)
+    return m_lin + m_ang + jnp.diag(jnp.asarray(chain.armature, dtype))
+
+
+def _bias(chain: Chain, dq, a, o, x, inertia, jv, jw, lower):
+    """c = sum_i Jv_i^T m_i bv_i + Jw_i^T (I_i bw_i + w_i x I_i w_i), the Newton-Euler
+    equations projected on the joints, with the bias (ddq = 0) accelerations
+
+        w_i = sum_{j<=i} a_j dq_j,      bw_i = sum_{j<=i} (w_j x a_j) dq_j,
+        bv_i = sum_{j<=i} (w_j x a_j dq_j) x (x_i - o_j) + a_j dq_j x (v(x_i) - v(o_j)),
+
+    v(p) the velocity of a point p of the body (point velocities from the same sums).
+    """
+    wr = a * dq[:, None]  # (n, 3) relative angular velocity of each joint
+    w = jnp.cumsum(wr, axis=0)
+    dwr = jnp.cross(w, wr)  # time derivative of a_j dq_j (a_j turns with body j)
+    bw = jnp.cumsum(dwr, axis=0)
+    vx = jnp.einsum("ija,j->ia", jv, dq)  # com velocities
+    # anchor velocities v(o_j) = sum_{k<j} wr_k x (o_j - o_k)  (k = j adds zero)
+    vo = jnp.sum(jnp.cross(wr[None, :, :], o[:, None, :] - o[None, :, :]) * lower[..., None], 1)
+    rel = x[:, None, :] - o[None, :, :]  # (i, j, 3)
+    bv = jnp.cross(dwr[None], rel) + jnp.cross(wr[None], vx[:, None, :] - vo[None, :, :])
+    bv = jnp.sum(bv * lower[..., None], axis=1)
+    mass = jnp.asarray(chain.mass, dq.dtype)
+    f = mass[:, None] * bv
+    iw = jnp.einsum("iab,ib->ia", inertia, w)
+    nt = jnp.einsum("iab,ib->ia", inertia, bw) + jnp.cross(w, iw)
+    return jnp.einsum("ija,ia->j", jv, f) + jnp.einsum("ija,ia->j", jw, nt)
+
+
+def chain_bias(chain: Chain, q: Float[Array, "7"], dq: Float[Array, "7"]) -> Float[Array, "7"]:
+    """c(q, dq) = C(q, dq) dq of a chain, no gravity (see :func:`_bias` for the math)."""
+    a, o, x, inertia = chain_kinematics(chain, q)
+    jv, jw, lower = _jacobians(a, o, x, q.dtype)
+    return _bias(chain, dq, a, o, x, inertia, jv, jw, lower)
+
+
+def chain_forward_dynamics(
+    q: Float[Array, "7"],
+    dq: Float[Array, "7"],
+    tau: Float[Array, "7"],
+    chain: Chain | None = None,
+) -> Float[Array, "7"]:
+    """ddq = M(q)^-1 (tau - c(q, dq) - damping dq) of a chain (default: the nominal Panda),
+    gravity compensated by the robot. Same result as :func:`forward_dynamics`, ~20x cheaper."""
+    chain = nominal_chain() if chain is None else chain
+    a, o, x, inertia = chain_kinematics(chain, q)
+    jv, jw, lower = _jacobians(a, o, x, q.dtype)
+    m = _mass(chain, q.dtype, jv, jw, inertia)
+    c = _bias(chain, dq, a, o, x, inertia, jv, jw, lower)
+    passive = jnp.asarray(chain.damping, q.dtype) * dq
+    return jnp.linalg.solve(m, tau - c - passive)

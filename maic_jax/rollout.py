@@ -25,10 +25,10 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from maic_jax import kinematics, panda
+from maic_jax import kinematics
 from maic_jax import plant as plant_lib
 from maic_jax import scenarios as scen
-from maic_jax.types import Controller, Goal, Obs
+from maic_jax.types import Controller, Goal
 
 PHASES = ("full", "transient", "steady")
 #: Errors accumulated per phase: name -> number of components per sample.
@@ -48,14 +48,23 @@ class Timing(NamedTuple):
         return self.n_steps // self.log_every
 
 
-def timing(sc: scen.Scenario, dt: float, duration_s: float | None = None, log_every: int = 10):
+def timing(
+    sc: scen.Scenario,
+    dt: float,
+    duration_s: float | None = None,
+    log_every: int = 10,
+    block: int = 1,
+) -> Timing:
+    """Ticks of a protocol; ``n_steps`` is rounded down to a multiple of the log period and
+    of ``block`` (a controller's slow period)."""
     duration_s = sc.duration_s if duration_s is None else duration_s
     if not (np.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration must be a positive number of seconds, got {duration_s}")
     if log_every < 1:
         raise ValueError(f"log_every must be >= 1, got {log_every}")
     n_steps = int(round(duration_s / dt))
-    n_steps = max(log_every, n_steps - n_steps % log_every)
+    unit = int(np.lcm(log_every, max(block, 1)))
+    n_steps = max(unit, n_steps - n_steps % unit)
     return Timing(
         n_steps=n_steps,
         hold_steps=int(round(sc.hold_s / dt)),
@@ -82,6 +91,7 @@ class Carry(NamedTuple):
     plant: plant_lib.PlantState
     ctrl: Any
     acc: dict
+    image: Any = None  # the camera frame held between frames (image sense only)
 
 
 def _zero_acc(dtype) -> dict:
@@ -109,6 +119,21 @@ def _accumulate(entry: dict, err: jax.Array, phase_mask: jax.Array, valid) -> di
     }
 
 
+def _block_sizes(tm: Timing, slow_every: int) -> int:
+    """Check the slow period against the log period; returns the slow period (0 = none)."""
+    if slow_every <= 0:
+        return 0
+    big, small = max(slow_every, tm.log_every), min(slow_every, tm.log_every)
+    if big % small:
+        raise ValueError(
+            f"controller period {slow_every} ticks must divide or be a multiple of the "
+            f"log period {tm.log_every} ticks"
+        )
+    if tm.n_steps % big:
+        raise ValueError(f"n_steps {tm.n_steps} is not a multiple of {big} ticks")
+    return slow_every
+
+
 def simulate(
     plant: plant_lib.Plant,
     controller: Controller,
@@ -125,14 +150,22 @@ def simulate(
     """Run one arm through the protocol. Returns (final Carry, logs or None).
 
     ``logs`` (one row per log tick): ``t`` (), ``q`` (7,), ``tau`` (7,), ``goal`` () index,
-    plus the controller's readout entries.
+    plus the controller's readout entries of rank <= 1.
     """
     dtype = model.opt.timestep.dtype
     senses = controller.senses
+    tick_senses = tuple(s for s in senses if s != "image")
+    wants_image = "image" in senses
+    slow = _block_sizes(tm, controller.slow_every)
+    if wants_image and not slow:
+        raise ValueError("a controller with the image sense must set SLOW_EVERY (camera rate)")
+    if wants_image and camera is None:
+        raise ValueError("the controller needs images: pass a camera to the rollout")
     n_goals = goals.q.shape[0]
-    ps = plant_lib.init(plant, model, q0, key)
-    obs0 = plant_lib.observe(dist, ps, senses, camera)
-    cs = controller.init(params, obs0)
+
+    def read(ps, image):
+        obs = plant_lib.observe(dist, ps, tick_senses)
+        return obs._replace(image=image) if wants_image else obs
 
     def segment(tick):
         seg = jnp.minimum(tick // tm.hold_steps, n_goals - 1)
@@ -140,22 +173,36 @@ def simulate(
         transient = in_seg < tm.transient_steps
         return seg, jnp.stack([jnp.asarray(True), transient, ~transient])
 
+    def goal_at(tick):
+        seg, _ = segment(tick)
+        return jax.tree.map(lambda g: g[seg], goals)
+
     def control_tick(c: Carry, _):
         ps = c.plant
-        obs = plant_lib.observe(dist, ps, senses, camera)
-        seg, mask = segment(ps.tick)
-        goal = jax.tree.map(lambda g: g[seg], goals)
+        obs = read(ps, c.image)
+        _, mask = segment(ps.tick)
+        goal = goal_at(ps.tick)
         cs, tau = controller.step(params, c.ctrl, obs, goal)
         q_true, _ = plant_lib.true_state(ps)
         acc = dict(c.acc)
         acc["goal"] = _accumulate(acc["goal"], q_true - goal.q, mask, True)
         ps = plant_lib.step(plant, model, dist, ps, tau)
-        return Carry(ps, cs, acc), None
+        return c._replace(plant=ps, ctrl=cs, acc=acc), None
 
-    def log_tick(c: Carry, _):
-        c, _ = jax.lax.scan(control_tick, c, None, length=tm.log_every)
+    def ticks(c: Carry, n: int) -> Carry:
+        return jax.lax.scan(control_tick, c, None, length=n)[0]
+
+    def slow_block(c: Carry, n: int) -> Carry:
+        """Camera frame and slow controller update, then ``n`` control ticks."""
+        image = camera(plant_lib.true_state(c.plant)[0]) if wants_image else c.image
+        cs = c.ctrl
+        if controller.slow_step is not None:
+            cs = controller.slow_step(params, cs, read(c.plant, image), goal_at(c.plant.tick))
+        return ticks(c._replace(ctrl=cs, image=image), n)
+
+    def log_row(c: Carry):
         ps = c.plant
-        obs = plant_lib.observe(dist, ps, senses, camera)
+        obs = read(ps, c.image)
         seg, mask = segment(ps.tick)
         ro = controller.readout(params, c.ctrl, obs)
         acc = dict(c.acc)
@@ -166,7 +213,8 @@ def simulate(
             err = jnp.linalg.norm(ro["ee"] - ee_obs)[None]
             acc["ee"] = _accumulate(acc["ee"], err, mask, True)
         if "image_err" in ro:
-            acc["image"] = _accumulate(acc["image"], jnp.reshape(ro["image_err"], (1,)), mask, True)
+            err = jnp.reshape(ro["image_err"], (1,))
+            acc["image"] = _accumulate(acc["image"], err, mask, True)
         row = None
         if log:
             q_true, _ = plant_lib.true_state(ps)
@@ -177,10 +225,39 @@ def simulate(
                 "goal": seg,
                 **{k: v for k, v in ro.items() if jnp.ndim(v) <= 1},
             }
-        return Carry(ps, c.ctrl, acc), row
+        return c._replace(acc=acc), row
 
-    carry = Carry(ps, cs, _zero_acc(dtype))
-    carry, logs = jax.lax.scan(log_tick, carry, None, length=tm.n_logs)
+    def log_period(c: Carry, _):
+        if not slow:
+            c = ticks(c, tm.log_every)
+        elif slow <= tm.log_every:
+            c = jax.lax.scan(
+                lambda c, _: (slow_block(c, slow), None), c, None, length=tm.log_every // slow
+            )[0]
+        else:
+            c = ticks(c, tm.log_every)
+        return log_row(c)
+
+    ps = plant_lib.init(plant, model, q0, key)
+    image0 = camera(q0) if wants_image else None
+    cs = controller.init(params, read(ps, image0))
+    carry = Carry(ps, cs, _zero_acc(dtype), image0)
+    if slow > tm.log_every:
+        # blocks of `slow` ticks, each holding slow // log_every log periods
+        def block(c: Carry, _):
+            image = camera(plant_lib.true_state(c.plant)[0]) if wants_image else c.image
+            cs = c.ctrl
+            if controller.slow_step is not None:
+                obs = read(c.plant, image)
+                cs = controller.slow_step(params, cs, obs, goal_at(c.plant.tick))
+            c = c._replace(ctrl=cs, image=image)
+            return jax.lax.scan(log_period, c, None, length=slow // tm.log_every)
+
+        carry, logs = jax.lax.scan(block, carry, None, length=tm.n_steps // slow)
+        if logs is not None:
+            logs = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), logs)
+    else:
+        carry, logs = jax.lax.scan(log_period, carry, None, length=tm.n_logs)
     return carry, logs
 
 
@@ -246,29 +323,10 @@ def run(
     params = controller.default_params() if params is None else params
     if controller.validate is not None:
         params = controller.validate(params)
-    tm = timing(sc, plant.dt, duration_s, log_every)
+    tm = timing(sc, plant.dt, duration_s, log_every, controller.slow_every)
     keys = jax.random.split(jax.random.PRNGKey(seed), 2 * n_arms)
     dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys[:n_arms])
     goals = make_goals(sc, controller.senses, dtype, camera)
     runner = make_runner(plant, controller, tm, camera=camera, log=log)
     q0 = jnp.asarray(sc.start, dtype)
     return runner(params, dists, keys[n_arms:], plant.model, goals, q0)
-
-
-def q0_array(sc: scen.Scenario, dtype) -> jax.Array:
-    return jnp.asarray(sc.start, dtype)
-
-
-__all__ = [
-    "ERRORS",
-    "PHASES",
-    "Result",
-    "Timing",
-    "make_goals",
-    "make_runner",
-    "run",
-    "simulate",
-    "timing",
-    "Obs",
-    "panda",
-]

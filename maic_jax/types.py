@@ -9,6 +9,11 @@ A controller is an Optax-style NamedTuple of pure functions::
 ``params`` and ``state`` are pytrees, so ``vmap`` over params is a gain sweep and ``vmap``
 over (state, obs) is a batch of arms. ``readout`` exposes what a controller believes (for
 metrics); ``senses`` names the optional readings it needs (``"ee"``, ``"image"``).
+
+Multi-rate controllers set ``slow_every`` (ticks) and ``slow_step(params, state, obs, goal)
+-> state``: the rollout calls it at the start of every block of ``slow_every`` ticks by
+static scan nesting (``lax.cond`` under ``vmap`` would run both branches every tick). Images
+are rendered only at those instants and held in between (a camera frame rate).
 """
 
 from __future__ import annotations
@@ -49,6 +54,8 @@ class Controller(NamedTuple):
     readout: Callable[[PyTree, PyTree, Obs], dict[str, Array]]
     senses: tuple[str, ...] = ()
     validate: Callable[[PyTree], PyTree] | None = None
+    slow_every: int = 0
+    slow_step: Callable[[PyTree, PyTree, Obs, Goal], PyTree] | None = None
 
 
 def no_readout(params: PyTree, state: PyTree, obs: Obs) -> dict[str, Array]:

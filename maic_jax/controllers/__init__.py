@@ -52,4 +52,6 @@ def get(name: str) -> Controller:
         readout=getattr(mod, "readout", no_readout),
         senses=tuple(getattr(mod, "SENSES", ())),
         validate=getattr(mod, "validate_params", None),
+        slow_every=int(getattr(mod, "SLOW_EVERY", 0)),
+        slow_step=getattr(mod, "slow_step", None),
     )
