@@ -7,6 +7,7 @@ Importing the package sets the XLA CPU flag MJX needs (see :mod:`maic_jax._xla`)
 from maic_jax import _xla
 
 _xla.ensure_cpu_flags()
+_xla.import_mjx_quietly()
 
 from maic_jax.types import Controller, Goal, Obs  # noqa: E402
 

@@ -40,3 +40,13 @@ def ensure_cpu_flags() -> None:
         )
         return
     os.environ["XLA_FLAGS"] = (flags + " " + CPU_FLAG).strip()
+
+
+def import_mjx_quietly() -> None:
+    """Import mujoco.mjx once with stdout captured: MJX 3.17 prints "Failed to import warp"
+    when the optional Warp backend is absent, which would pollute our CLI's output."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        import mujoco.mjx  # noqa: F401

@@ -100,6 +100,10 @@ SCENARIOS: dict[str, Scenario] = {
 }
 
 
+#: stable ids for seeding each scenario's random stream
+SCENARIO_IDS = {name: i for i, name in enumerate(SCENARIOS)}
+
+
 def get(name: str, **overrides) -> Scenario:
     """A scenario by name, with fields overridden (e.g. ``hold_s=5``)."""
     if name not in SCENARIOS:

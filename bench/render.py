@@ -1,0 +1,101 @@
+"""Render docs/benchmarks.md from bench/results/*.json (tables + a throughput plot)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+HEADER = """# Benchmarks
+
+Rendered by `python -m bench` from the JSON files in `bench/results/` (do not edit by hand;
+the narrative sections live in `docs/performance.md`). Every figure names its machine and
+device; ratios are against a baseline measured in the same run.
+"""
+
+
+def _flat(d, prefix=""):
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            yield from _flat(v, key + ".")
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            continue  # tables are rendered separately
+        elif isinstance(v, (list, tuple)) and len(v) > 12:
+            continue
+        else:
+            yield key, v
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v).replace("\n", " ")[:200]
+
+
+def _table(rows: list[dict]) -> str:
+    cols = list(rows[0].keys())
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    out += ["| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def render(results_dir: Path, doc: Path) -> None:
+    files = sorted(Path(results_dir).glob("*.json"))
+    parts = [HEADER]
+    curves = {}
+    for f in files:
+        res = json.loads(f.read_text())
+        parts.append(f"\n## {f.stem}\n")
+        parts.append(
+            f"Machine: {res.get('platform')} / {res.get('device_kind')} on {res.get('host')} "
+            f"({res.get('cpu_count')} CPUs), jax {res.get('jax_version')}, "
+            f"x64={res.get('x64')}, {res.get('date')}. Command: `{res.get('command')}`\n"
+        )
+        for k, v in res.items():
+            if isinstance(v, list) and v and isinstance(v[0], dict):
+                parts.append(f"\n**{k}**\n\n" + _table(v) + "\n")
+                if all("batch" in r and "arm_steps_per_s" in r for r in v):
+                    curves[f"{f.stem}:{k}"] = [(r["batch"], r["arm_steps_per_s"]) for r in v]
+        scalars = [
+            (k, v)
+            for k, v in _flat(res)
+            if k
+            not in (
+                "platform",
+                "device_kind",
+                "host",
+                "cpu_count",
+                "jax_version",
+                "x64",
+                "date",
+                "command",
+            )  # fmt: skip
+        ]
+        if scalars:
+            parts.append("\n| figure | value |\n|---|---|")
+            parts += [f"| {k} | {_fmt(v)} |" for k, v in scalars]
+            parts.append("")
+    if curves:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+        for name, pts in curves.items():
+            b, s = zip(*sorted(pts), strict=True)
+            ax.plot(b, s, marker="o", label=name)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("batch (arms)")
+        ax.set_ylabel("arm-steps / s")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+        fig.tight_layout()
+        img = doc.parent / "img" / "throughput.png"
+        img.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(img)
+        plt.close(fig)
+        parts.insert(1, "\n![throughput against batch size](img/throughput.png)\n")
+    doc.parent.mkdir(parents=True, exist_ok=True)
+    doc.write_text("\n".join(parts) + "\n")

@@ -1,0 +1,135 @@
+"""Run controllers on the paper's experiments and collect Table 1 metrics and curves.
+
+Scenarios that share a plant structure and timing (all but ``inertial``, whose bottle adds
+degrees of freedom) run as one batch: their differences are per-arm data
+(:class:`~maic_jax.plant.Disturbance`), so one compiled rollout serves them all. A table of
+C controllers therefore costs 2 C compilations, not 5 C.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from maic_jax import controllers as registry
+from maic_jax import metrics, plots, rollout
+from maic_jax import scenarios as scen
+
+
+class TableResult(NamedTuple):
+    results: dict[str, dict[str, dict[str, float]]]  # controller -> scenario -> aggregate
+    rows: list[dict[str, Any]]  # per-arm rows (CSV)
+    curves: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]  # scenario -> controller
+    seconds: dict[str, float]  # controller -> wall time
+
+
+def _camera_for(controller, plant):
+    if "image" not in controller.senses:
+        return None
+    from maic_jax.senses import camera as camera_lib
+
+    return camera_lib.make_camera(plant.mj_model)
+
+
+def _group(scs: Sequence[scen.Scenario]) -> list[list[scen.Scenario]]:
+    groups: dict[tuple, list[scen.Scenario]] = {}
+    for sc in scs:
+        key = (sc.bottle, sc.goals, sc.start, sc.hold_s, sc.transient_s)
+        groups.setdefault(key, []).append(sc)
+    return list(groups.values())
+
+
+def run_group(
+    controller,
+    params,
+    scs: Sequence[scen.Scenario],
+    *,
+    n_arms: int,
+    seed: int,
+    duration_s: float | None,
+    log: bool = True,
+):
+    """One compiled batched rollout for scenarios of one plant structure.
+
+    Returns {scenario name: (per-arm metrics, logs or None)}.
+    """
+    plant = scen.build_plant(scs[0])
+    dtype = plant.model.opt.timestep.dtype
+    camera = _camera_for(controller, plant)
+    tm = rollout.timing(scs[0], plant.dt, duration_s, block=controller.slow_every)
+    dists, keys = [], []
+    for i, sc in enumerate(scs):
+        # per scenario its own seeded stream, independent of the grouping
+        k = jax.random.fold_in(jax.random.PRNGKey(seed), scen.SCENARIO_IDS[sc.name])
+        k_dist, k_arm = jax.random.split(k)
+        dists.append(
+            jax.vmap(lambda kk, sc=sc: scen.sample_disturbance(sc, plant, kk, dtype))(
+                jax.random.split(k_dist, n_arms)
+            )
+        )
+        keys.append(jax.random.split(k_arm, n_arms))
+        del i
+    dist = jax.tree.map(lambda *x: jnp.concatenate(x), *dists)
+    key = jnp.concatenate(keys)
+    goals = rollout.make_goals(scs[0], controller.senses, dtype, camera)
+    runner = rollout.make_runner(plant, controller, tm, camera=camera, log=log)
+    res = runner(params, dist, key, plant.model, goals, jnp.asarray(scs[0].start, dtype))
+    res = jax.device_get(res._replace(final=None))
+    out = {}
+    for i, sc in enumerate(scs):
+        sl = slice(i * n_arms, (i + 1) * n_arms)
+        pick = lambda tree, sl=sl: jax.tree.map(lambda x: np.asarray(x)[sl], tree)  # noqa: E731
+        per_arm = metrics.arm_metrics(pick(res.acc), pick(res.flags))
+        out[sc.name] = (per_arm, pick(res.logs) if log else None)
+    return out
+
+
+def run_table(
+    controller_names: Sequence[str],
+    scenario_names: Sequence[str],
+    *,
+    quick: bool = False,
+    n_arms: int = 1,
+    seed: int = 0,
+    duration_s: float | None = None,
+    params: Mapping[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> TableResult:
+    """Every controller on every scenario (metrics aggregated over ``n_arms`` seeded arms).
+
+    ``overrides``: Scenario fields replaced in every scenario (e.g. a single held goal).
+    """
+    scs = [scen.get(s, **(overrides or {})) for s in scenario_names]
+    if quick:
+        scs = [scen.quick(s) for s in scs]
+    ctrls = [registry.get(c) for c in controller_names]
+    results: dict = {}
+    rows: list = []
+    curves: dict = {s.name: {} for s in scs}
+    seconds: dict = {}
+    for ctrl in ctrls:
+        t0 = time.perf_counter()
+        p = (params or {}).get(ctrl.name)
+        p = ctrl.default_params() if p is None else p
+        if ctrl.validate is not None:
+            p = ctrl.validate(p)
+        results[ctrl.name] = {}
+        for group in _group(scs):
+            if progress:
+                progress(f"{ctrl.name}: {', '.join(s.name for s in group)}")
+            out = run_group(ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s)
+            for sc in group:
+                per_arm, logs = out[sc.name]
+                results[ctrl.name][sc.name] = metrics.aggregate(per_arm)
+                rows += metrics.per_arm_rows(ctrl.name, sc.name, per_arm)
+                curves[sc.name][ctrl.name] = plots.mean_abs_goal_error(logs, sc.goals_array)
+        seconds[ctrl.name] = time.perf_counter() - t0
+    # keep the scenario order asked for
+    results = {c: {s.name: results[c][s.name] for s in scs} for c in results}
+    return TableResult(results=results, rows=rows, curves=curves, seconds=seconds)

@@ -1,0 +1,178 @@
+"""The paper's evaluation measures (Results section), from the rollout's on-device sums.
+
+For an error signal e (joint goal error ``q - q_goal`` per joint, every 1 kHz tick;
+perception error ``mu_q - q_obs`` per joint, end-effector reconstruction error
+``|ee_pred - FK(q_obs)|`` and image reconstruction error (Frobenius norm), at the log rate)
+and a phase P (full; transient = first ``transient_s`` of each goal; steady = the rest)::
+
+    RMSE_P = sqrt( sum_{t in P, j} e_j(t)^2 / N_P )
+    std_P  = sqrt( sum e^2 / N_P - (sum e / N_P)^2 )      (population std of the same samples)
+
+Note: the paper's Table 1 reports RMSE below std in several cells, which cannot hold for
+these definitions (RMSE^2 = std^2 + mean^2), so its "RMSE" must be some other statistic; our
+numbers are the standard ones and are not directly comparable cell by cell.
+
+An arm *failed* when its simulation diverged, a joint left its range, a commanded torque was
+non-finite, or its goal error is not finite. Failed arms are excluded from aggregates.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from maic_jax.rollout import ERRORS, PHASES
+
+#: per error: the statistics reported
+STATS = {"goal": ("rmse", "std"), "perception": ("rmse", "std"), "ee": ("mean", "max"),
+         "image": ("mean", "max")}  # fmt: skip
+
+
+def arm_metrics(acc: Mapping, flags: Mapping) -> dict[str, np.ndarray]:
+    """Per-arm metrics from a batched ``Result`` (``acc`` sums with leading arm axis).
+
+    Keys ``f"{error}_{stat}_{phase}"`` (e.g. ``goal_rmse_steady``), NaN where a controller
+    does not provide that error, and ``failed`` (bool).
+    """
+    out: dict[str, np.ndarray] = {}
+    for err in ERRORS:
+        a = {k: np.asarray(v, dtype=np.float64) for k, v in acc[err].items()}
+        n = a["n"]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(n > 0, a["sum"] / n, np.nan)
+            ms = np.where(n > 0, a["sq"] / n, np.nan)
+            values = {
+                "rmse": np.sqrt(ms),
+                "std": np.sqrt(np.maximum(ms - mean**2, 0.0)),
+                "mean": mean,
+                "max": np.where(n > 0, a["absmax"], np.nan),
+            }
+        for stat in STATS[err]:
+            for i, phase in enumerate(PHASES):
+                out[f"{err}_{stat}_{phase}"] = values[stat][..., i]
+    failed = (
+        np.asarray(flags["diverged"], bool)
+        | np.asarray(flags["over_limit"], bool)
+        | (np.asarray(flags["n_bad_torque"]) > 0)
+        | ~np.isfinite(out["goal_rmse_full"])
+    )
+    out["failed"] = failed
+    return out
+
+
+def aggregate(per_arm: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """Mean of every metric over the arms that did not fail (NaN-free when any succeeded)."""
+    failed = np.asarray(per_arm["failed"], bool)
+    ok = ~failed
+    out: dict[str, float] = {
+        "n_arms": int(failed.size),
+        "n_failed": int(failed.sum()),
+        "success_rate": float(ok.mean()) if failed.size else float("nan"),
+    }
+    for k, v in per_arm.items():
+        if k == "failed":
+            continue
+        v = np.asarray(v, dtype=np.float64)[ok]
+        v = v[np.isfinite(v)]
+        out[k] = float(v.mean()) if v.size else float("nan")
+    return out
+
+
+def _fmt(x: float) -> str:
+    return "-" if not np.isfinite(x) else f"{x:.2E}"
+
+
+def table1_markdown(
+    results: Mapping[str, Mapping[str, Mapping[str, float]]],
+    controllers: Sequence[str],
+    scenarios: Sequence[str],
+    error: str = "goal",
+) -> str:
+    """The layout of the paper's Table 1: phases x controllers rows, experiments x (RMSE, std)."""
+    s1, s2 = STATS[error]
+    head = "| phase | controller | " + " | ".join(f"{s} {s1} | {s} {s2}" for s in scenarios) + " |"
+    sep = "|" + "---|" * (2 + 2 * len(scenarios))
+    lines = [head, sep]
+    for phase in PHASES:
+        for c in controllers:
+            cells = []
+            for s in scenarios:
+                r = results.get(c, {}).get(s, {})
+                if r and r.get("n_failed") == r.get("n_arms"):
+                    cells += ["failed", "failed"]
+                    continue
+                cells += [
+                    _fmt(r.get(f"{error}_{s1}_{phase}", np.nan)),
+                    _fmt(r.get(f"{error}_{s2}_{phase}", np.nan)),
+                ]
+            lines.append(f"| {phase} | {c} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def ablation_markdown(
+    results: Mapping[str, Mapping[str, Mapping[str, float]]],
+    pairs: Sequence[tuple[str, str]],
+    scenario: str = "vanilla",
+) -> str:
+    """The layout of the paper's Table 2: full-experiment RMSE and std, each model and its
+    ablation."""
+    lines = ["| controller | RMSE [rad] | std [rad] |", "|---|---|---|"]
+    for full, ablated in pairs:
+        for c in (full, ablated):
+            r = results.get(c, {}).get(scenario)
+            if r is None:
+                continue
+            lines.append(f"| {c} | {_fmt(r['goal_rmse_full'])} | {_fmt(r['goal_std_full'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def failures_markdown(results: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
+    rows = [
+        f"| {c} | {s} | {r['n_failed']} / {r['n_arms']} |"
+        for c, per in results.items()
+        for s, r in per.items()
+        if r["n_failed"]
+    ]
+    if not rows:
+        return "No arm failed (diverged, left its joint range or got a non-finite torque).\n"
+    return "| controller | scenario | failed arms |\n|---|---|---|\n" + "\n".join(rows) + "\n"
+
+
+def rows_csv(per_arm_rows: Sequence[Mapping[str, object]]) -> str:
+    """CSV text of per-arm rows (``controller``, ``scenario``, ``arm`` + metric columns)."""
+    if not per_arm_rows:
+        return ""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(per_arm_rows[0].keys()))
+    w.writeheader()
+    for r in per_arm_rows:
+        w.writerow({k: (f"{v:.6e}" if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def per_arm_rows(controller: str, scenario: str, per_arm: Mapping[str, np.ndarray]):
+    n = np.asarray(per_arm["failed"]).size
+    return [
+        {"controller": controller, "scenario": scenario, "arm": i}
+        | {k: (bool(v[i]) if k == "failed" else float(v[i])) for k, v in per_arm.items()}
+        for i in range(n)
+    ]
+
+
+def to_json(obj) -> str:
+    def clean(x):
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        if isinstance(x, (float, np.floating)):
+            return None if not np.isfinite(x) else float(x)
+        if isinstance(x, np.integer):
+            return int(x)
+        return x
+
+    return json.dumps(clean(obj), indent=2)

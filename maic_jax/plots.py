@@ -1,0 +1,46 @@
+"""Figures like the paper's: mean absolute joint goal error over time per experiment."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def mean_abs_goal_error(logs: Mapping, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t (T,), mean over arms and joints of |q - q_goal| (T,)) from batched logs."""
+    q = np.asarray(logs["q"])  # (arms, T, 7)
+    seg = np.asarray(logs["goal"])  # (arms, T)
+    err = np.abs(q - goals[seg]).mean(axis=(0, 2))
+    return np.asarray(logs["t"])[0], err
+
+
+def goal_error_figure(
+    curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    title: str,
+    path: str | Path,
+    windows: np.ndarray | None = None,
+) -> Path:
+    """One line per controller; shaded push windows (the paper's red rectangles)."""
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=120)
+    if windows is not None:
+        for a, b in np.asarray(windows):
+            ax.axvspan(a, b, color="red", alpha=0.12, lw=0)
+    for name, (t, e) in curves.items():
+        ax.plot(t, e, lw=1.0, label=name)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("mean |q - q_goal| [rad]")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

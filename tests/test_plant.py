@@ -1,0 +1,196 @@
+"""The bundled model and the FCI-like plant: kinematics, MJX vs C MuJoCo, torque interface."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from maic_jax import kinematics, panda
+from maic_jax import plant as P
+from maic_jax import scenarios as S
+
+
+def test_flange_matches_dh_table_at_random_configurations():
+    m = panda.mj_model()
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    fk = jax.jit(kinematics.flange_position)
+    for _ in range(50):
+        q = rng.uniform(panda.Q_MIN, panda.Q_MAX)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        dh = panda.dh_flange_pose(q)[:3, 3]
+        assert np.abs(d.site("flange").xpos - dh).max() < 1e-6
+        assert np.abs(np.asarray(fk(jnp.asarray(q))) - dh).max() < 1e-6
+    d.qpos[:] = 0
+    mujoco.mj_kinematics(m, d)
+    np.testing.assert_allclose(d.site("flange").xpos, [0.088, 0.0, 0.926], atol=1e-9)
+
+
+def test_model_constants():
+    m = panda.mj_model()
+    assert m.opt.timestep == 0.001 and m.nu == 7 and m.nv == 7
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    np.testing.assert_allclose(m.actuator_ctrlrange[:, 1], panda.TAU_MAX)
+    np.testing.assert_allclose(m.jnt_range[:, 0], panda.Q_MIN)
+    np.testing.assert_allclose(m.jnt_range[:, 1], panda.Q_MAX)
+    allowed = {int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_CYLINDER)}
+    assert {int(t) for t in m.geom_type} <= allowed
+    assert m.camera("front").id >= 0 and m.site("flange").id >= 0
+    published = [0.629769, 4.970684, 0.646926, 3.228604, 3.587895, 1.225946, 1.666555, 0.735522]
+    np.testing.assert_allclose(m.body_mass[1:9], published, atol=1e-9)
+
+
+MJX_VS_C = textwrap.dedent(
+    """
+    import maic_jax, jax, jax.numpy as jnp, mujoco, numpy as np
+    from mujoco import mjx
+    from maic_jax import panda
+    assert not jax.config.jax_enable_x64
+    m = panda.mj_model(); d = mujoco.MjData(m)
+    d.qpos[:] = panda.HOME
+    mx = mjx.put_model(m); dx = mjx.make_data(mx).replace(qpos=jnp.asarray(panda.HOME, jnp.float32))
+    t = np.arange(2000) * 1e-3
+    taus = (np.array([3.0, 3.0, 2.0, 2.0, 0.5, 0.5, 0.2])[None] * np.sin(2 * np.pi * t[:, None]
+            * np.array([0.5, 0.7, 0.9, 1.1, 1.3, 1.5, 1.7])[None]))
+    ref = []
+    for tau in taus:
+        d.ctrl[:] = tau; mujoco.mj_step(m, d); ref.append(d.qpos.copy())
+    def body(dx, tau):
+        dx = mjx.step(mx, dx.replace(ctrl=tau)); return dx, dx.qpos
+    _, qs = jax.jit(lambda dx, u: jax.lax.scan(body, dx, u))(dx, jnp.asarray(taus, jnp.float32))
+    assert qs.dtype == jnp.float32
+    err = np.abs(np.asarray(qs) - np.asarray(ref)).max()
+    moved = np.abs(np.asarray(ref)[-1] - panda.HOME).max()
+    print(err, moved)
+    assert moved > 0.05, moved
+    assert err < 1e-3, err
+    """
+)
+
+
+def test_mjx_rollout_equals_c_mujoco_in_float32():
+    env = dict(os.environ, MAIC_JAX_X64="0", JAX_ENABLE_X64="0")
+    out = subprocess.run([sys.executable, "-c", MJX_VS_C], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_package_sets_the_cpu_fusion_flag():
+    code = "import os, maic_jax; print(os.environ.get('XLA_FLAGS', ''))"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert "--xla_cpu_use_fusion_emitters=false" in out.stdout
+
+
+@pytest.fixture(scope="module")
+def vanilla_plant():
+    return S.build_plant(S.get("vanilla"))
+
+
+def _run_plant(plant, dist, taus, q0=panda.HOME):
+    model = plant.model
+    dtype = model.opt.timestep.dtype
+    st = P.init(plant, model, jnp.asarray(q0, dtype), jax.random.PRNGKey(0))
+
+    def body(s, tau):
+        s = P.step(plant, model, dist, s, tau)
+        return s, (s.tau, s.data.qpos)
+
+    return jax.jit(lambda s, u: jax.lax.scan(body, s, u))(st, jnp.asarray(taus, dtype))
+
+
+def test_torque_interface_clips_rate_limits_and_rejects_nan(vanilla_plant):
+    dist = P.no_disturbance(dtype=jnp.float64)
+    taus = np.zeros((300, 7))
+    taus[:150] = 1000.0  # far over the limits
+    taus[150:155] = np.nan
+    final, (applied, _) = _run_plant(vanilla_plant, dist, taus)
+    applied = np.asarray(applied)
+    steps = np.diff(np.vstack([np.zeros(7), applied]), axis=0)
+    assert np.abs(steps).max() <= 1000.0 * 1e-3 + 1e-9  # 1000 Nm/s at 1 kHz
+    assert np.all(np.abs(applied) <= panda.TAU_MAX + 1e-9)
+    np.testing.assert_allclose(applied[149, 4:], panda.TAU_MAX[4:])  # wrist saturated
+    assert np.all(np.isfinite(applied))
+    assert int(final.n_bad_torque) == 5
+    # after NaN commands the torque ramps towards zero, never jumps
+    assert np.all(np.abs(applied[150] - applied[149]) <= 1.0 + 1e-9)
+
+
+def test_gravity_is_compensated_from_the_nominal_model(vanilla_plant):
+    dist = P.no_disturbance(dtype=jnp.float64)
+    _, (_, qpos) = _run_plant(vanilla_plant, dist, np.zeros((500, 7)))
+    assert np.abs(np.asarray(qpos)[-1, :7] - panda.HOME).max() < 1e-9
+
+
+def test_bottle_changes_holding_torque_and_moves_by_itself():
+    sc = S.get("inertial")
+    mj = S.build_mj_model(sc)
+    bare = panda.mj_model()
+    g_bare = P.gravity_torque(bare, panda.HOME)
+    g_bottle = P.gravity_torque(mj, np.concatenate([panda.HOME, np.zeros(3)]))
+    assert np.abs(g_bottle - g_bare).max() > 0.3  # Nm: the payload weighs on the arm
+    plant = P.make_plant(mj)
+    dist = P.no_disturbance(dtype=jnp.float64)
+    # the robot does not compensate the payload: under zero command the arm sags and the
+    # water sloshes inside the bottle
+    _, (_, qpos) = _run_plant(plant, dist, np.zeros((1000, 7)))
+    qpos = np.asarray(qpos)
+    assert np.abs(qpos[-1, :7] - panda.HOME).max() > 1e-3
+    water = qpos[:, 7:]
+    assert np.abs(water).max() > 1e-4 and np.std(water[:, 2]) > 1e-5
+
+
+def test_band_tension_is_nonzero_and_bounded():
+    sc = S.get("constraint")
+    plant = S.build_plant(sc)
+    dist = S.sample_disturbance(sc, plant, jax.random.PRNGKey(0), jnp.float64)
+    rng = np.random.default_rng(1)
+    tension = jax.jit(lambda d: P.band_force(plant, dist, d)[1])
+    from mujoco import mjx
+
+    ts = []
+    for _ in range(20):
+        q = rng.uniform(panda.Q_MIN, panda.Q_MAX)
+        d = mjx.kinematics(plant.model, mjx.make_data(plant.model).replace(qpos=jnp.asarray(q)))
+        ts.append(float(tension(d)))
+    ts = np.array(ts)
+    assert np.all(ts >= 0) and np.all(ts <= sc.band.max_tension + 1e-9)
+    assert np.mean(ts > 0) > 0.5 and ts.max() == pytest.approx(sc.band.max_tension)
+
+
+def test_pushes_only_inside_their_windows():
+    sc = S.get("human")
+    plant = S.build_plant(sc)
+    for seed in range(3):
+        dist = S.sample_disturbance(sc, plant, jax.random.PRNGKey(seed), jnp.float64)
+        t = jnp.arange(0.0, sc.duration_s, 0.01)
+        f = jax.vmap(lambda tt: P.push_force(dist, tt, plant.mj_model.nbody, jnp.float64))(t)
+        active = np.abs(np.asarray(f)).sum(axis=(1, 2)) > 0
+        wins = sc.push_windows()
+        inside = np.zeros_like(active)
+        for a, b in wins:
+            inside |= (np.asarray(t) >= a) & (np.asarray(t) < b)
+        assert active.any()
+        assert not np.any(active & ~inside)
+        mags = np.linalg.norm(np.asarray(dist.push_force), axis=1)
+        assert np.all((mags >= sc.pushes.force_range[0]) & (mags <= sc.pushes.force_range[1]))
+
+
+def test_noise_statistics_match_the_setting():
+    sc = S.get("noisy")
+    plant = S.build_plant(sc)
+    dist = S.sample_disturbance(sc, plant, jax.random.PRNGKey(0), jnp.float64)
+    st = P.init(plant, plant.model, jnp.asarray(panda.HOME), jax.random.PRNGKey(3))
+    ticks = jnp.arange(4000)
+    qs = jax.vmap(lambda k: P.observe(dist, st.replace(tick=k)).q)(ticks)
+    noise = np.asarray(qs) - panda.HOME
+    assert abs(noise.mean()) < 0.02
+    assert np.var(noise) == pytest.approx(0.1, rel=0.05)
+    # independent across joints and ticks
+    assert abs(np.corrcoef(noise[:-1, 0], noise[1:, 0])[0, 1]) < 0.05
