@@ -151,7 +151,8 @@ def init(plant: Plant, model: mjx.Model, q0: Float[Array, "7"], key: Array, dq0=
     if dq0 is not None:
         qvel = qvel.at[: panda.N_JOINTS].set(dq0)
     data = mjx.make_data(model).replace(qpos=qpos, qvel=qvel)
-    data = mjx.forward(model, data)
+    # body poses for the first tick's band force; mjx.step computes the rest itself
+    data = mjx.kinematics(model, data)
     return PlantState(
         data=data,
         tau=jnp.zeros((panda.N_JOINTS,), dtype),

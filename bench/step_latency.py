@@ -1,0 +1,140 @@
+"""Latency of one jitted single-arm controller ``step`` on CPU, for every registered controller.
+
+For each name in :func:`maic_jax.controllers.names` (so controllers that land later are
+picked up unchanged): ``jax.jit(step)`` on the CPU device, with the arm at home and the
+goal q_d1; warm calls first, then ``n`` timed calls, each one ``block_until_ready`` and
+timed with ``time.perf_counter`` (state fed back, as in the loop). Reports median and p99
+in microseconds, and the same for ``slow_step`` where a controller has one. Readings a
+controller asks for through ``SENSES`` are provided: ``ee`` from the forward kinematics,
+``image`` as a black 128x128 frame (the step's cost does not depend on the pixels; rendering
+is not part of the step). A controller that cannot be built here (e.g. missing trained
+weights) is reported with its error instead of a figure.
+
+Baselines in the same run: ``dispatch_floor``, a jitted ``x + 1`` on a (7,) array (the
+fixed cost of calling any jitted function from Python here), and per controller
+``dispatch_same_pytrees``: a trivial jitted body with the controller's own params, state,
+obs and goal pytrees in and out (the cost of passing its leaves, which grows with their
+number). ``step_fixed_params``: the step with params baked into the compiled function, as a
+fixed-gain real-time loop would run it. The figures are wall-clock on a shared machine:
+compare them only within one run.
+
+Target (issue 3): AIC and uAIC median <= 20 us.
+"""
+
+from __future__ import annotations
+
+import importlib
+import platform
+import time
+
+import maic_jax  # noqa: F401  (XLA CPU flag before jax initialises)
+from maic_jax import precision
+
+precision.configure()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from maic_jax import controllers, kinematics, panda  # noqa: E402
+from maic_jax.types import Goal, Obs  # noqa: E402
+
+TARGET_US = {"aic": 20.0, "uaic": 20.0}
+
+
+def _time_calls(fn, carry, n: int, warm: int) -> dict:
+    for _ in range(warm):
+        carry = jax.block_until_ready(fn(carry))
+    ts = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        carry = jax.block_until_ready(fn(carry))
+        ts[i] = time.perf_counter() - t0
+    us = ts * 1e6
+    return {
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "min_us": float(np.min(us)),
+        "n_calls": n,
+    }
+
+
+def _readings(senses: tuple[str, ...], q: jax.Array, image_size: int = 128):
+    ee = kinematics.flange_position(q) if "ee" in senses else None
+    image = jnp.zeros((image_size, image_size), q.dtype) if "image" in senses else None
+    return ee, image
+
+
+def measure(name: str, n: int, warm: int) -> dict:
+    ctrl = controllers.get(name)
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):
+        params = ctrl.default_params()
+        if ctrl.validate is not None:
+            params = ctrl.validate(params)
+        dtype = precision.float_dtype()
+        q = jnp.asarray(panda.HOME, dtype)
+        ee, image = _readings(ctrl.senses, q)
+        obs = Obs(q=q, dq=jnp.zeros_like(q), ee=ee, image=image)
+        gq = jnp.asarray(panda.GOALS[0], dtype)
+        g_ee, g_image = _readings(ctrl.senses, gq)
+        goal = Goal(q=gq, ee=g_ee, image=g_image)
+        state0 = ctrl.init(params, obs)
+        step = jax.jit(ctrl.step)
+        out = {"senses": list(ctrl.senses)}
+        out["step"] = _time_calls(lambda s: step(params, s[0], obs, goal), (state0, None), n, warm)
+        # params baked into the compiled step (a fixed-gain loop): fewer arguments to pass
+        fixed = jax.jit(lambda s, o, g: ctrl.step(params, s, o, g))
+        out["step_fixed_params"] = _time_calls(
+            lambda s: fixed(s[0], obs, goal), (state0, None), n, warm
+        )
+        # baseline: the same pytrees in and out through a trivial jitted body
+        trivial = jax.jit(lambda p, s, o, g: (jax.tree.map(lambda v: v * 1, s), o.q * 1))
+        out["dispatch_same_pytrees"] = _time_calls(
+            lambda s: trivial(params, s[0], obs, goal), (state0, None), n, warm
+        )
+        mod = importlib.import_module(controllers.REGISTRY[name][0])
+        if hasattr(mod, "slow_step"):
+            slow = jax.jit(mod.slow_step)
+            out["slow_every"] = int(getattr(mod, "SLOW_EVERY", 1))
+            out["slow_step"] = _time_calls(
+                lambda s: slow(params, s, obs, goal), state0, max(n // 10, 20), warm
+            )
+    if name in TARGET_US:
+        out["target_us"] = TARGET_US[name]
+        out["meets_target"] = out["step"]["median_us"] <= TARGET_US[name]
+    return out
+
+
+def run(quick: bool = False) -> dict:
+    """Median / p99 latency (us) of one jitted step per controller; JSON-able."""
+    n, warm = (300, 30) if quick else (3000, 200)
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):
+        x = jnp.zeros(7)
+        floor = jax.jit(lambda v: v + 1)
+        baseline = _time_calls(floor, x, n, warm)
+    results = {}
+    for name in controllers.names():
+        try:
+            results[name] = measure(name, n, warm)
+        except Exception as e:  # noqa: BLE001  (report, do not abort the other controllers)
+            results[name] = {"error": f"{type(e).__name__}: {e}"}
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "device_kind": jax.devices()[0].device_kind,
+        "timed_on": cpu.device_kind,
+        "jax": jax.__version__,
+        "x64": bool(jax.config.jax_enable_x64),
+        "quick": quick,
+        "dispatch_floor": baseline,
+        "controllers": results,
+    }
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(run(quick="--quick" in sys.argv), indent=2))

@@ -1,0 +1,198 @@
+"""Active inference controller of Pezzato et al. 2020 (AIC), registered as ``aic``.
+
+Generative model, written once as a free energy (:mod:`maic_jax.free_energy`):
+
+- belief ``mu_tilde = [mu, mu', mu'']`` of the joint state, shape (3, 7) (n_d = 2);
+- modalities (eq:g_mu): joint positions ``g_q = mu`` (Sigma_q = ``var_q``) and
+  velocities ``g_dq = mu'`` (Sigma_dq = ``var_dq``), both acting with dx/da = I;
+- prior dynamics ``f(mu) = mu_d - mu`` (the goal attracts the belief), orders 0 and 1 with
+  Sigma_mu = ``var_mu``, Sigma_mu' = ``var_dmu``; every rate k_m = ``k_mu``.
+
+So ``F = 1/2 [P_q eps_q^2 + P_dq eps_dq^2 + P_mu eps_mu^2 + P_mu' eps_mu'^2] + const``,
+eps_q = q - mu, eps_dq = dq - mu', eps_mu = mu' + mu - mu_d, eps_mu' = mu'' + mu'. The laws
+follow by autodiff (the tests check them against the hand-derived eq:up_me_gp (without the
+ee term), eq:mu'_GP, eq:mu''_GP, eq:fin_action_gp and Pezzato's published code)::
+
+    mu_tilde <- mu_tilde + dt (D mu_tilde - k_mu grad_mu_tilde F)      beliefs first,
+    tau      <- tau - dt k_a (P_q (q - mu) + P_dq (dq - mu'))          then the action,
+
+one forward-Euler step of ``dt`` per control tick, the action with the updated beliefs
+(the order of Pezzato's code). The integrated torque is clipped to ``panda.TAU_MAX``
+(this also keeps the integrator from winding up past what the FCI can apply).
+
+Bad readings. A tick whose reading (or whose update) is not finite holds the last good
+belief and torque, and counts the tick in ``State.n_bad``; the returned torque is always
+finite and within ``panda.TAU_MAX``.
+
+Presets (:data:`PRESETS`, variances, not precisions):
+
+- ``"pezzato"`` (default): Pezzato et al.'s published real-robot values, var_q 1, var_dq 1,
+  var_mu 5, var_dmu 10, k_mu 11.67, k_a 200 (1 kHz, on top of the robot's gravity
+  compensation, which is exactly our plant's FCI). Chosen as the default because it was
+  published for this controller on this robot with this torque interface, and it is
+  robust here: stable for k_a from 20 to thousands (facts.md, checked again below).
+- ``"maic"``: the MAIC paper's values, var_q 3, var_dq 3, var_mu 5, var_dmu 5, k_mu 18.67,
+  k_a 9 as printed in the paper. ``"maic-code"``: the same with the authors' code's
+  k_a = 900.
+
+Check in simulation (how the presets were judged; no value needed tuning). Vanilla
+protocol with each goal held 5 s (``scenarios.get("vanilla", hold_s=5, transient_s=2.5)``),
+friction on, float64, one arm, seed 0, presets batched through ``rollout.make_runner`` with
+``params_in_axes=0``. Final max_j |q_j - q_goal_j| (rad) at the end of goals 1..4 and the
+steady-phase RMS joint goal error:
+
+- ``pezzato`` (k_a 200): 0.0021 0.0030 0.0049 0.0040; steady RMS 0.016
+- ``pezzato`` with k_a 20: 0.012 0.002 0.037 0.034; with k_a 2000: 0.0024 0.0033 0.0050
+  0.0042 (stable across 20..2000, as facts.md says)
+- ``maic`` (k_a 9): 0.079 0.156 0.297 0.494; steady RMS 0.126 (the integral action is
+  100x slower than the code's and the arm does not reach the goals within the hold)
+- ``maic-code`` (k_a 900): 0.0011 0.0016 0.0025 0.0021; steady RMS 0.013
+
+So the paper's printed k_a = 9 does not fit this plant (nor, we believe, the authors' own
+runs: their code uses 900); we keep it as the literal ``"maic"`` preset only. No run left
+the joint ranges, diverged or commanded a non-finite torque; peak |tau| stayed under 5 Nm.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from maic_jax import free_energy as fe
+from maic_jax import panda
+from maic_jax.types import Goal, Obs
+
+SENSES: tuple[str, ...] = ()
+
+
+class Params(NamedTuple):
+    """AIC parameters (paper symbols; each a scalar or a (7,) per-joint vector).
+
+    var_q, var_dq: Sigma_q, Sigma_dq, sensory variances (rad^2, (rad/s)^2).
+    var_mu, var_dmu: Sigma_mu, Sigma_mu', prior-dynamics variances.
+    k_mu: belief learning rate (1/s). k_a: action rate (Nm/s per unit of Pi eps).
+    dt: Euler step (s).
+    """
+
+    var_q: ArrayLike
+    var_dq: ArrayLike
+    var_mu: ArrayLike
+    var_dmu: ArrayLike
+    k_mu: ArrayLike
+    k_a: ArrayLike
+    dt: ArrayLike
+
+
+class State(NamedTuple):
+    """mu: (3, 7) = [mu, mu', mu'']; tau: (7,) Nm; n_bad: () ticks held on a bad reading."""
+
+    mu: Float[Array, "3 7"]
+    tau: Float[Array, "7"]
+    n_bad: Int[Array, ""]
+
+
+PRESETS: dict[str, dict[str, float]] = {
+    "pezzato": dict(
+        var_q=1.0, var_dq=1.0, var_mu=5.0, var_dmu=10.0, k_mu=11.67, k_a=200.0, dt=0.001
+    ),
+    "maic": dict(var_q=3.0, var_dq=3.0, var_mu=5.0, var_dmu=5.0, k_mu=18.67, k_a=9.0, dt=0.001),
+    "maic-code": dict(
+        var_q=3.0, var_dq=3.0, var_mu=5.0, var_dmu=5.0, k_mu=18.67, k_a=900.0, dt=0.001
+    ),
+}
+DEFAULT_PRESET = "pezzato"
+
+
+def check_fields(
+    controller: str, params: NamedTuple, positive: tuple[str, ...], nonnegative=()
+) -> None:
+    """Raise ValueError unless every field is finite, of shape () or (7,), and in range."""
+    for name in params._fields:
+        v = np.asarray(getattr(params, name), dtype=float)
+        if v.shape not in ((), (panda.N_JOINTS,)):
+            raise ValueError(
+                f"{controller}: parameter {name} must be a scalar or a (7,) vector, "
+                f"got shape {v.shape}"
+            )
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{controller}: parameter {name} must be finite, got {v}")
+        if name in positive and np.any(v <= 0):
+            raise ValueError(f"{controller}: parameter {name} must be > 0, got {v}")
+        if name in nonnegative and np.any(v < 0):
+            raise ValueError(f"{controller}: parameter {name} must be >= 0, got {v}")
+
+
+def validate_params(p: Params) -> Params:
+    """Reject non-finite parameters, variances <= 0 and non-positive rates or step."""
+    check_fields("aic", p, positive=Params._fields)
+    return p
+
+
+def make_params(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Params:
+    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated."""
+    if preset not in PRESETS:
+        raise ValueError(f"aic: unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    unknown = set(overrides) - set(Params._fields)
+    if unknown:
+        raise ValueError(f"aic: unknown parameters {sorted(unknown)}; fields: {Params._fields}")
+    values = {**PRESETS[preset], **overrides}
+    return validate_params(Params(**{k: jnp.asarray(v) for k, v in values.items()}))
+
+
+def default_params() -> Params:
+    """Pezzato et al.'s published real-robot values (the default, see module docstring)."""
+    return make_params(DEFAULT_PRESET)
+
+
+def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]]:
+    """The AIC's generative model as free-energy terms (joints only)."""
+    k = params.k_mu
+    modalities = (
+        fe.Modality("q", lambda b: b[0], params.var_q, rate=k, k_a=params.k_a, dx_da=fe.IDENTITY),
+        fe.Modality("dq", lambda b: b[1], params.var_dq, rate=k, k_a=params.k_a, dx_da=fe.IDENTITY),
+    )
+    priors = fe.generalised_priors(
+        lambda mu, goal: goal.q - mu, (params.var_mu, params.var_dmu), rate=k
+    )
+    return modalities, priors
+
+
+def init(params: Params, obs: Obs) -> State:
+    """mu = q, mu' = dq, mu'' = 0, tau = 0."""
+    del params
+    mu = jnp.stack([obs.q, obs.dq, jnp.zeros_like(obs.q)])
+    return State(mu=mu, tau=jnp.zeros_like(obs.q), n_bad=jnp.zeros((), jnp.int32))
+
+
+def all_finite(*arrays: Array) -> Array:
+    """() bool: every element of every array is finite (x * 0 is 0 iff x is finite; one
+    fused reduction instead of one per array, which matters for the step's latency)."""
+    return jnp.isfinite(sum(jnp.sum(a * 0) for a in arrays))
+
+
+def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
+    """One control tick: beliefs, then action with the updated beliefs (forward Euler)."""
+    good = all_finite(obs.q, obs.dq)
+    # a bad tick's readings are replaced by the belief, so every value stays finite
+    x = {"q": jnp.where(good, obs.q, state.mu[0]), "dq": jnp.where(good, obs.dq, state.mu[1])}
+    modalities, priors = model(params)
+    b = tuple(state.mu)  # the orders as a tuple: see free_energy's note on speed
+    b_dot = fe.belief_flow(b, x, goal, modalities, priors)
+    b = tuple(bi + params.dt * di for bi, di in zip(b, b_dot, strict=True))
+    tau = state.tau + params.dt * fe.action_flow(b, x, state.tau, modalities)
+    tau_max = jnp.asarray(panda.TAU_MAX, tau.dtype)
+    tau = jnp.clip(tau, -tau_max, tau_max)
+    mu = jnp.stack(b)
+    ok = good & all_finite(mu, tau)
+    # keep the state's dtype (float64 params with float32 readings must not promote it)
+    mu = jnp.where(ok, mu, state.mu).astype(state.mu.dtype)
+    tau = jnp.where(ok, tau, state.tau).astype(state.tau.dtype)
+    return State(mu=mu, tau=tau, n_bad=state.n_bad + (~ok).astype(jnp.int32)), tau
+
+
+def readout(params: Params, state: State, obs: Obs) -> dict[str, Array]:
+    del params, obs
+    return {"mu_q": state.mu[0]}
