@@ -160,9 +160,9 @@ def chain_kinematics(chain: Chain, q: Float[Array, "7"]):
     """World joint axes a_i, joint anchors o_i (body origins), centres of mass x_i and
     world inertias I_i = R_i I_i^body R_i^T. Returns (a, o, x, inertia): (n, 3) x3, (n, 3, 3).
 
-    Body i's pose T_i = T_{i-1} [R_rel,i Rot(axis_i, q_i), pos_i; 0, 1] (hinge through the
-    body origin), Rot by Rodrigues: I + sin(q) K + (1 - cos q) K^2 with K = skew(axis).
-    Only the 4x4 products are sequential; the rest is batched over the links.
+    Body i's pose: o_i = o_{i-1} + R_{i-1} pos_i, R_i = R_{i-1} R_rel,i Rot(axis_i, q_i)
+    (hinge through the body origin), Rot by Rodrigues: I + sin(q) K + (1 - cos q) K^2 with
+    K = skew(axis). Only these products are sequential; the rest is batched over the links.
     """
     dt = q.dtype
     n = q.shape[0]
@@ -171,17 +171,16 @@ def chain_kinematics(chain: Chain, q: Float[Array, "7"]):
     eye = jnp.eye(3, dtype=dt)
     hinge = eye + jnp.sin(q)[:, None, None] * k + (1 - jnp.cos(q))[:, None, None] * k2
     rel = jnp.einsum("nij,njk->nik", jnp.asarray(chain.rot, dt), hinge)
-    local = jnp.zeros((n, 4, 4), dt).at[:, :3, :3].set(rel)
-    local = local.at[:, :3, 3].set(jnp.asarray(chain.pos, dt)).at[:, 3, 3].set(1.0)
-    base = np.eye(4)
-    base[:3, :3], base[:3, 3] = chain.base_rot, chain.base_pos
-    t = jnp.asarray(base, dt)
-    poses = []
-    for i in range(n):
-        t = t @ local[i]
-        poses.append(t)
-    poses = jnp.stack(poses)
-    rot, o = poses[:, :3, :3], poses[:, :3, 3]
+    pos = jnp.asarray(chain.pos, dt)
+    r = jnp.asarray(chain.base_rot, dt)
+    p = jnp.asarray(chain.base_pos, dt)
+    rots, origins = [], []
+    for i in range(n):  # (no scatter ops: they are slow on CPU under vmap and jvp)
+        p = p + r @ pos[i]
+        r = r @ rel[i]
+        rots.append(r)
+        origins.append(p)
+    rot, o = jnp.stack(rots), jnp.stack(origins)
     a = jnp.einsum("nij,nj->ni", rot, jnp.asarray(chain.axis, dt))
     x = o + jnp.einsum("nij,nj->ni", rot, jnp.asarray(chain.com, dt))
     inertia = jnp.einsum("nij,njk,nlk->nil", rot, jnp.asarray(chain.inertia, dt), rot)
@@ -209,7 +208,7 @@ def _mass(chain: Chain, dtype, jv, jw, inertia):
     return m_lin + m_ang + jnp.diag(jnp.asarray(chain.armature, dtype))
 
 
-def _bias(chain: Chain, dq, a, o, x, inertia, jv, jw, lower):
+def _bias(chain: Chain, dq, a, o, x, inertia, jv, jw, lower, ddq=None):
     """c = sum_i Jv_i^T m_i bv_i + Jw_i^T (I_i bw_i + w_i x I_i w_i), the Newton-Euler
     equations projected on the joints, with the bias (ddq = 0) accelerations
 
@@ -217,6 +216,8 @@ def _bias(chain: Chain, dq, a, o, x, inertia, jv, jw, lower):
         bv_i = sum_{j<=i} (w_j x a_j dq_j) x (x_i - o_j) + a_j dq_j x (v(x_i) - v(o_j)),
 
     v(p) the velocity of a point p of the body (point velocities from the same sums).
+    With ``ddq``, the accelerations gain Jw_i ddq and Jv_i ddq: the result is then the
+    inverse dynamics M(q) ddq + c(q, dq).
     """
     wr = a * dq[:, None]  # (n, 3) relative angular velocity of each joint
     w = jnp.cumsum(wr, axis=0)
@@ -228,6 +229,9 @@ def _bias(chain: Chain, dq, a, o, x, inertia, jv, jw, lower):
     rel = x[:, None, :] - o[None, :, :]  # (i, j, 3)
     bv = jnp.cross(dwr[None], rel) + jnp.cross(wr[None], vx[:, None, :] - vo[None, :, :])
     bv = jnp.sum(bv * lower[..., None], axis=1)
+    if ddq is not None:
+        bw = bw + jnp.cumsum(a * ddq[:, None], axis=0)
+        bv = bv + jnp.einsum("ija,j->ia", jv, ddq)
     mass = jnp.asarray(chain.mass, dq.dtype)
     f = mass[:, None] * bv
     iw = jnp.einsum("iab,ib->ia", inertia, w)
@@ -240,6 +244,16 @@ def chain_bias(chain: Chain, q: Float[Array, "7"], dq: Float[Array, "7"]) -> Flo
     a, o, x, inertia = chain_kinematics(chain, q)
     jv, jw, lower = _jacobians(a, o, x, q.dtype)
     return _bias(chain, dq, a, o, x, inertia, jv, jw, lower)
+
+
+def chain_inverse_dynamics(
+    chain: Chain, q: Float[Array, "7"], dq: Float[Array, "7"], ddq: Float[Array, "7"]
+) -> Float[Array, "7"]:
+    """M(q) ddq + c(q, dq) (no gravity, no damping) in one Newton-Euler pass."""
+    a, o, x, inertia = chain_kinematics(chain, q)
+    jv, jw, lower = _jacobians(a, o, x, q.dtype)
+    arm = jnp.asarray(chain.armature, q.dtype) * ddq  # rotor inertia, outside the links
+    return _bias(chain, dq, a, o, x, inertia, jv, jw, lower, ddq) + arm
 
 
 def chain_forward_dynamics(
@@ -256,4 +270,37 @@ def chain_forward_dynamics(
     m = _mass(chain, q.dtype, jv, jw, inertia)
     c = _bias(chain, dq, a, o, x, inertia, jv, jw, lower)
     passive = jnp.asarray(chain.damping, q.dtype) * dq
-    return jnp.linalg.solve(m, tau - c - passive)
+    fac = jax.scipy.linalg.cho_factor(m, lower=True)  # M is symmetric positive definite
+    return jax.scipy.linalg.cho_solve(fac, tau - c - passive)
+
+
+def chain_forward_dynamics_jacobians(
+    q: Float[Array, "7"],
+    dq: Float[Array, "7"],
+    tau: Float[Array, "7"],
+    chain: Chain | None = None,
+) -> tuple[Float[Array, "7"], Float[Array, "7 7"], Float[Array, "7 7"], Float[Array, "7 7"]]:
+    """ddq and its Jacobians (d ddq/dq, d ddq/d dq, d ddq/d tau) of
+    :func:`chain_forward_dynamics`, by differentiating the inverse dynamics at fixed ddq
+    (no linear solve inside the AD)::
+
+        ID(q, dq) = M(q) ddq + c(q, dq) + damping dq = tau
+        d ddq/dq = -M^-1 dID/dq,   d ddq/d dq = -M^-1 dID/d dq,   d ddq/d tau = M^-1
+
+    dID/dq by forward-mode AD over q (7 tangents), dID/d dq over dq with the kinematics of
+    q reused. Batches well under vmap (one Cholesky, no batched solves of tangents).
+    """
+    chain = nominal_chain() if chain is None else chain
+    dt = q.dtype
+    damping = jnp.asarray(chain.damping, dt)
+    a, o, x, inertia = chain_kinematics(chain, q)
+    jv, jw, lower = _jacobians(a, o, x, dt)
+    m = _mass(chain, dt, jv, jw, inertia)
+    bias = lambda v: _bias(chain, v, a, o, x, inertia, jv, jw, lower)
+    fac = jax.scipy.linalg.cho_factor(m, lower=True)
+    m_inv = jax.scipy.linalg.cho_solve(fac, jnp.eye(q.shape[0], dtype=dt))
+    ddq = m_inv @ (tau - bias(dq) - damping * dq)
+
+    id_q = jax.jacfwd(lambda qq: chain_inverse_dynamics(chain, qq, dq, ddq))(q)
+    id_dq = jax.jacfwd(bias)(dq) + jnp.diag(damping)
+    return ddq, -m_inv @ id_q, -m_inv @ id_dq, m_inv

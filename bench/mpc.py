@@ -1,0 +1,155 @@
+"""MPC baseline (issue 6): milliseconds per plan, batched plans per second.
+
+- ``single``: one arm, ``jax.jit(slow_step)`` (one 10 Hz replanning: shifted warm start,
+  ``n_iter`` box-constrained Gauss-Newton iLQR iterations over N = 20), called in a loop
+  where the nominal model (RK2 over 0.1 s under the plan's first torque) moves the arm
+  between plans, so each warm start is the realistic one. The first plan after a goal
+  switch (from home toward q_d1) is timed apart as ``cold_ms``. Median / p90 of the
+  ``block_until_ready`` wall time of each call.
+- ``batched``: ``jax.jit(jax.vmap(slow_step))`` over B arms (goals q_d1..q_d4 in turn, every
+  arm from home), plans per second = B / median call time.
+- ``protocol_s_per_arm``: 800 plans (the 80 s protocol at 10 Hz) x the single-arm median:
+  the MPC's own share of a table run per arm, before the plant's 80,000 ticks.
+- ``cpu_ms_*``: process CPU time per call (all threads): less sensitive than wall time to
+  other jobs on a shared machine (a single arm runs on about one core).
+- Baseline in the same run, why the model is our own rigid-body code: one forward-dynamics
+  call through MJX (:func:`maic_jax.dynamics.forward_dynamics`) vs the serial-chain
+  Newton-Euler (:func:`maic_jax.dynamics.chain_forward_dynamics`), jitted, single call.
+
+Wall-clock on a shared machine: compare figures only within one run.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+
+import maic_jax  # noqa: F401  (XLA CPU flag before jax initialises)
+from maic_jax import precision
+
+precision.configure()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from maic_jax import dynamics, panda  # noqa: E402
+from maic_jax.controllers import mpc  # noqa: E402
+from maic_jax.types import Goal, Obs  # noqa: E402
+
+
+def _stats(ts: np.ndarray) -> dict:
+    ms = ts * 1e3
+    return {
+        "median_ms": float(np.median(ms)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "min_ms": float(np.min(ms)),
+        "n_calls": int(ms.size),
+    }
+
+
+def _single(params, n: int, dtype) -> dict:
+    plan = jax.jit(mpc.slow_step)
+    move = jax.jit(lambda x, tau: mpc.rk2(x, tau, params.h))
+    q = jnp.asarray(panda.HOME, dtype)
+    x = jnp.concatenate([q, jnp.zeros_like(q)])
+    goal = Goal(q=jnp.asarray(panda.GOALS[0], dtype))
+    state = mpc.init(params, Obs(q=q, dq=jnp.zeros_like(q)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(plan(params, state, Obs(q=x[:7], dq=x[7:]), goal))
+    compile_s = time.perf_counter() - t0
+    ts = np.empty(n + 1)
+    cpu = 0.0
+    for i in range(n + 1):
+        obs = Obs(q=x[:7], dq=x[7:])
+        t0, c0 = time.perf_counter(), time.process_time()
+        state = jax.block_until_ready(plan(params, state, obs, goal))
+        ts[i] = time.perf_counter() - t0
+        cpu += (time.process_time() - c0) if i else 0.0
+        x = move(x, state.tau)
+    err = float(jnp.max(jnp.abs(x[:7] - goal.q)))
+    return {
+        "compile_s": compile_s,
+        "cold_ms": float(ts[0] * 1e3),
+        **_stats(ts[1:]),
+        "cpu_ms_per_plan": cpu / n * 1e3,
+        "n_fail": int(state.n_fail),
+        "model_goal_error_rad_after": err,
+    }
+
+
+def _batched(params, sizes, n: int, dtype) -> dict:
+    fn = jax.jit(jax.vmap(mpc.slow_step, in_axes=(None, 0, 0, 0)))
+    out = {}
+    for b in sizes:
+        q = jnp.tile(jnp.asarray(panda.HOME, dtype), (b, 1))
+        obs = Obs(q=q, dq=jnp.zeros_like(q))
+        goals = Goal(q=jnp.asarray(panda.GOALS[np.arange(b) % 4], dtype))
+        state = jax.vmap(lambda o: mpc.init(params, o))(obs)
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(fn(params, state, obs, goals))
+        compile_s = time.perf_counter() - t0
+        ts = np.empty(n)
+        c0 = time.process_time()
+        for i in range(n):
+            t0 = time.perf_counter()
+            state = jax.block_until_ready(fn(params, state, obs, goals))
+            ts[i] = time.perf_counter() - t0
+        cpu_ms = (time.process_time() - c0) / n * 1e3
+        s = _stats(ts)
+        out[str(b)] = {
+            **s,
+            "compile_s": compile_s,
+            "plans_per_s": b / (s["median_ms"] * 1e-3),
+            "ms_per_plan_per_arm": s["median_ms"] / b,
+            "cpu_ms_per_call": cpu_ms,
+        }
+    return out
+
+
+def _fd_baseline(n: int, dtype) -> dict:
+    dynamics.nominal_model(dtype == jnp.float64)  # build the cached MJX model outside jit
+    q = jnp.asarray(panda.HOME, dtype)
+    dq = jnp.full((7,), 0.3, dtype)
+    tau = jnp.ones((7,), dtype)
+    out = {}
+    for name, fn in (
+        ("mjx_forward_dynamics_us", dynamics.forward_dynamics),
+        ("chain_forward_dynamics_us", dynamics.chain_forward_dynamics),
+    ):
+        f = jax.jit(fn)
+        jax.block_until_ready(f(q, dq, tau))
+        ts = np.empty(n)
+        for i in range(n):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(q, dq, tau))
+            ts[i] = time.perf_counter() - t0
+        out[name] = float(np.median(ts) * 1e6)
+    return out
+
+
+def run(quick: bool = False) -> dict:
+    dtype = precision.float_dtype()
+    params = mpc.default_params()
+    n = 20 if quick else 100
+    sizes = (1, 8) if quick else (1, 8, 64)
+    single = _single(params, n, dtype)
+    return {
+        "platform": platform.platform(),
+        "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
+        "dtype": str(jnp.dtype(dtype)),
+        "horizon": params.horizon,
+        "n_iter_per_plan": params.n_iter,
+        "n_line_search": len(params.alphas),
+        "single": single,
+        "protocol_s_per_arm": 800 * single["median_ms"] * 1e-3,
+        "batched": _batched(params, sizes, max(5, n // 4), dtype),
+        "baseline_forward_dynamics": _fd_baseline(200, dtype),
+    }
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(run(quick=True), indent=2))

@@ -1,0 +1,26 @@
+"""Wall time of the paper table: every available controller x 5 experiments x 80 s.
+
+``quick`` runs the ``--quick`` protocol (goals held 5 s) instead of the full 80 s one.
+"""
+
+from __future__ import annotations
+
+import time
+
+from maic_jax import cli, experiments
+from maic_jax import controllers as registry
+from maic_jax import scenarios as scen
+
+
+def run(quick: bool = False) -> dict:
+    present = registry.names()
+    ctrls = [c for c in cli.TABLE_CONTROLLERS if c in present]
+    t0 = time.perf_counter()
+    table = experiments.run_table(ctrls, list(scen.SCENARIOS), quick=quick)
+    wall = time.perf_counter() - t0
+    return {
+        "controllers": ",".join(ctrls),
+        "protocol_s": 20.0 if quick else 80.0,
+        "table_wall_s": wall,
+        "per_controller_s": table.seconds,
+    }
