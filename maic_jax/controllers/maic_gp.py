@@ -1,0 +1,230 @@
+"""MAIC-GP (paper section "MAIC-GP"), registered as ``maic-gp`` and ``maic-gp-ablated``.
+
+The AIC's generative model (:mod:`maic_jax.controllers.aic`) plus one more sensory
+modality, the end-effector position read by an external sensor, predicted by the learned
+GP ``g_ee(mu)`` (:mod:`maic_jax.senses.gp`, eq:g_ee). One free energy
+(:mod:`maic_jax.free_energy`), readings x = {q, dq, ee}, belief mu_tilde = [mu, mu', mu'']::
+
+    F = 1/2 P_q |q - mu|^2 + 1/2 P_dq |dq - mu'|^2 + 1/2 P_ee |ee - g_ee(mu)|^2     senses
+      + 1/2 P_mu |mu' + mu - q_d|^2 + 1/2 P_mu' |mu'' + mu'|^2                     prior
+    (f(mu) = q_d - mu; P = 1/Sigma; rates: k_mu for the joint and prior terms, k_ee for ee)
+
+Belief flow = ``free_energy.belief_flow`` (autodiff through the GP), which is::
+
+    d mu/dt   = mu'  + k_mu P_q eps_q + k_ee P_ee J^T eps_ee - k_mu P_mu eps_mu  (eq:up_me_gp)
+    d mu'/dt  = mu'' + k_mu P_dq eps_dq - k_mu P_mu eps_mu - k_mu P_mu' eps_mu'  (eq:mu'_GP)
+    d mu''/dt = - k_mu P_mu' eps_mu'                                             (eq:mu''_GP)
+    eps_q = q - mu, eps_dq = dq - mu', eps_ee = ee - g_ee(mu),
+    eps_mu = mu' + mu - q_d, eps_mu' = mu'' + mu',   J = d g_ee / d mu (3, 7)
+
+Action = ``free_energy.action_flow`` with dx/da = I for the joints (sign only, as the paper
+after Pezzato et al.) and dx_ee/da = J for the end effector (the paper's "partial_a ee
+times dg_ee/dmu", identity for partial_a ee)::
+
+    d tau/dt = -k_a (P_q eps_q + P_dq eps_dq + J^T P_ee eps_ee)                  (eq:fin_action_gp)
+
+Forward Euler, beliefs first, then the action with the updated beliefs (the AIC's order);
+tau clipped to ``panda.TAU_MAX``. The tests check these laws against the hand-derived ones
+with the paper's closed-form GP derivative.
+
+The goal. ``Goal(q, ee)``: the rollout fills ``goal.ee`` with the flange position of the
+joint goal; the paper's MAIC-GP laws put only the joint goal q_d in the prior (eps_mu), so
+``goal.ee`` is accepted but does not enter F.
+
+Ablation (``ablated_params``, ``maic-gp-ablated``): ``use_ee = 0`` weights the end-effector
+term out of both flows (its rate and action gain are multiplied by ``use_ee``); everything
+else, the GP in the params included, is the same pytree.
+
+Presets (variances): ``"maic-code"`` (default): the paper's values var_q 3, var_dq 3,
+var_mu 5, var_dmu 5, var_ee 6, k_mu 18.67, k_ee 1.4 with the authors' code's k_a = 900;
+``"maic"``: the same with the printed k_a = 9 (too slow here to reach the goals: see the
+AIC's note). The paper's k_q 1.5 and k_v 0.2 have no place in the printed MAIC-GP laws and
+are not used.
+
+Bad readings: a tick whose reading or update is not finite holds the last good belief and
+torque and counts it in ``State.n_bad``; the torque is always finite and within TAU_MAX.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from maic_jax import free_energy as fe
+from maic_jax import panda
+from maic_jax.controllers.aic import all_finite
+from maic_jax.senses import gp as gp_lib
+from maic_jax.types import Goal, Obs
+
+SENSES: tuple[str, ...] = ("ee",)
+
+
+class Params(NamedTuple):
+    """MAIC-GP parameters (variances, not precisions; scalars or (7,) per joint; var_ee a
+    scalar or (3,)).
+
+    gp: the end-effector GP (:class:`maic_jax.senses.gp.GP`). var_q, var_dq: Sigma_q,
+    Sigma_dq. var_mu, var_dmu: Sigma_mu, Sigma_mu'. var_ee: Sigma_ee (m^2). k_mu, k_ee:
+    belief rates. k_a: action rate. use_ee: weight in [0, 1] of the end-effector sense
+    (1 MAIC-GP, 0 ablated). dt: Euler step (s).
+    """
+
+    gp: gp_lib.GP
+    var_q: ArrayLike
+    var_dq: ArrayLike
+    var_mu: ArrayLike
+    var_dmu: ArrayLike
+    var_ee: ArrayLike
+    k_mu: ArrayLike
+    k_ee: ArrayLike
+    k_a: ArrayLike
+    use_ee: ArrayLike
+    dt: ArrayLike
+
+
+class State(NamedTuple):
+    """mu: (3, 7) = [mu, mu', mu'']; tau: (7,) Nm; n_bad: () ticks held on a bad reading."""
+
+    mu: Float[Array, "3 7"]
+    tau: Float[Array, "7"]
+    n_bad: Int[Array, ""]
+
+
+_PAPER = dict(
+    var_q=3.0, var_dq=3.0, var_mu=5.0, var_dmu=5.0, var_ee=6.0, k_mu=18.67, k_ee=1.4, dt=0.001
+)
+PRESETS: dict[str, dict[str, float]] = {
+    "maic-code": {**_PAPER, "k_a": 900.0, "use_ee": 1.0},
+    "maic": {**_PAPER, "k_a": 9.0, "use_ee": 1.0},
+}
+DEFAULT_PRESET = "maic-code"
+_SCALARS = tuple(f for f in Params._fields if f != "gp")
+
+
+def validate_params(p: Params) -> Params:
+    """Reject non-finite or out-of-range parameters and a malformed GP."""
+    for name in _SCALARS:
+        v = np.asarray(getattr(p, name), dtype=float)
+        shapes = ((), (3,)) if name == "var_ee" else ((), (panda.N_JOINTS,))
+        if v.shape not in shapes:
+            raise ValueError(
+                f"maic-gp: parameter {name} must have shape in {shapes}, got {v.shape}"
+            )
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"maic-gp: parameter {name} must be finite, got {v}")
+        if name == "use_ee":
+            if np.any(v < 0) or np.any(v > 1):
+                raise ValueError(f"maic-gp: use_ee must lie in [0, 1], got {v}")
+        elif np.any(v <= 0):
+            raise ValueError(f"maic-gp: parameter {name} must be > 0, got {v}")
+    gp = p.gp
+    if not isinstance(gp, gp_lib.GP):
+        raise ValueError(f"maic-gp: params.gp must be a maic_jax.senses.gp.GP, got {type(gp)}")
+    X = np.asarray(gp.X)
+    if X.ndim != 2 or X.shape[1] != panda.N_JOINTS or np.shape(gp.alpha) != (len(X), 3):
+        raise ValueError(
+            f"maic-gp: the GP must map 7 joints to 3 coordinates, got X {X.shape}, "
+            f"alpha {np.shape(gp.alpha)}"
+        )
+    if not all(np.all(np.isfinite(np.asarray(v))) for v in gp):
+        raise ValueError("maic-gp: the GP contains NaN or Inf")
+    return p
+
+
+def make_params(
+    preset: str = DEFAULT_PRESET, gp: gp_lib.GP | None = None, **overrides: ArrayLike
+) -> Params:
+    """Params of a named preset with fields overridden; ``gp`` defaults to
+    :func:`maic_jax.senses.gp.load_default` (trained GP, else the cached small default)."""
+    if preset not in PRESETS:
+        raise ValueError(f"maic-gp: unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    unknown = set(overrides) - set(_SCALARS)
+    if unknown:
+        raise ValueError(f"maic-gp: unknown parameters {sorted(unknown)}; fields: {_SCALARS}")
+    gp = gp_lib.load_default() if gp is None else gp
+    values = {**PRESETS[preset], **overrides}
+    return validate_params(Params(gp=gp, **{k: jnp.asarray(v) for k, v in values.items()}))
+
+
+def default_params() -> Params:
+    """The paper's MAIC-GP values with the authors' k_a (``"maic-code"``), default GP."""
+    return make_params(DEFAULT_PRESET)
+
+
+def ablated_params() -> Params:
+    """MAIC-GP without the end-effector sense (``use_ee = 0``): the paper's ablation."""
+    return make_params(DEFAULT_PRESET, use_ee=0.0)
+
+
+def g_ee(params: Params, mu: Float[Array, "7"]) -> Float[Array, "3"]:
+    """The end-effector generative model g_ee(mu) (eq:g_ee)."""
+    return gp_lib.predict(params.gp, mu)
+
+
+def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]]:
+    """MAIC-GP's generative model as free-energy terms (joints + end effector)."""
+    k, w = params.k_mu, params.use_ee
+
+    def ee_dx_da(b, a):
+        # dx_ee/da = J = d g_ee/d mu, applied as a JVP (linear in a; its VJP is J^T v)
+        return jax.jvp(lambda m: g_ee(params, m), (b[0],), (a,))[1]
+
+    modalities = (
+        fe.Modality("q", lambda b: b[0], params.var_q, rate=k, k_a=params.k_a, dx_da=fe.IDENTITY),
+        fe.Modality("dq", lambda b: b[1], params.var_dq, rate=k, k_a=params.k_a, dx_da=fe.IDENTITY),
+        fe.Modality(
+            "ee",
+            lambda b: g_ee(params, b[0]),
+            params.var_ee,
+            rate=w * params.k_ee,
+            k_a=w * params.k_a,
+            dx_da=ee_dx_da,
+        ),
+    )
+    priors = fe.generalised_priors(
+        lambda mu, goal: goal.q - mu, (params.var_mu, params.var_dmu), rate=k
+    )
+    return modalities, priors
+
+
+def init(params: Params, obs: Obs) -> State:
+    """mu = q, mu' = dq, mu'' = 0, tau = 0."""
+    del params
+    mu = jnp.stack([obs.q, obs.dq, jnp.zeros_like(obs.q)])
+    return State(mu=mu, tau=jnp.zeros_like(obs.q), n_bad=jnp.zeros((), jnp.int32))
+
+
+def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
+    """One control tick: beliefs, then action with the updated beliefs (forward Euler)."""
+    if obs.ee is None:
+        raise ValueError("maic-gp needs the end-effector reading: observe with senses ('ee',)")
+    good = all_finite(obs.q, obs.dq, obs.ee)
+    # a bad tick's readings are replaced by finite stand-ins (the belief; zero for ee, which
+    # saves a GP evaluation): every value stays finite, and the tick's update is discarded
+    x = {
+        "q": jnp.where(good, obs.q, state.mu[0]),
+        "dq": jnp.where(good, obs.dq, state.mu[1]),
+        "ee": jnp.where(good, obs.ee, jnp.zeros_like(obs.ee)),
+    }
+    modalities, priors = model(params)
+    b = tuple(state.mu)  # the orders as a tuple: see free_energy's note on speed
+    b_dot = fe.belief_flow(b, x, goal, modalities, priors)
+    b = tuple(bi + params.dt * di for bi, di in zip(b, b_dot, strict=True))
+    tau = state.tau + params.dt * fe.action_flow(b, x, state.tau, modalities)
+    tau_max = jnp.asarray(panda.TAU_MAX, tau.dtype)
+    tau = jnp.clip(tau, -tau_max, tau_max)
+    mu = jnp.stack(b)
+    ok = good & all_finite(mu, tau)
+    mu = jnp.where(ok, mu, state.mu)
+    tau = jnp.where(ok, tau, state.tau)
+    return State(mu=mu, tau=tau, n_bad=state.n_bad + (~ok).astype(jnp.int32)), tau
+
+
+def readout(params: Params, state: State, obs: Obs) -> dict[str, Array]:
+    """Joint belief and the predicted end-effector position g_ee(mu)."""
+    del obs
+    return {"mu_q": state.mu[0], "ee": g_ee(params, state.mu[0])}
