@@ -50,7 +50,10 @@ def get(name: str) -> Controller:
         init=mod.init,
         step=mod.step,
         readout=getattr(mod, "readout", no_readout),
-        senses=tuple(getattr(mod, "SENSES", ())),
+        # a preset may drop a sense (an ablation needs no camera): SENSES_BY_FACTORY
+        senses=tuple(
+            getattr(mod, "SENSES_BY_FACTORY", {}).get(factory, getattr(mod, "SENSES", ()))
+        ),
         validate=getattr(mod, "validate_params", None),
         slow_every=int(getattr(mod, "SLOW_EVERY", 0)),
         slow_step=getattr(mod, "slow_step", None),

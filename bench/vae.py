@@ -1,0 +1,171 @@
+"""MAIC-VAE speed: single-arm step latency with the 128x128 decoder, in-loop camera frames,
+and batched closed-loop throughput with in-loop images.
+
+Figures (median of warm, jitted calls, one arm):
+
+- ``fast_step_us``: the 1 kHz tick (joint-space belief flow through g_q, action).
+- ``slow_step_us``: the camera-rate update (VJP of the 128x128 image decoder g_v).
+- ``camera_us``: one in-loop 128x128 frame (analytic ray casting); ``camera_mjx_ray_us``:
+  the same frame by ``mjx.ray`` (the alternative we did not choose), for comparison.
+- ``tick_with_vision_us``: camera + slow step + fast step: the worst tick, i.e. what the
+  loop would cost if vision ran every tick (the paper's 120 Hz loop did this).
+- ``rollout_arm_steps_per_s`` at each batch size: closed loop (plant + controller +
+  in-loop camera every SLOW_EVERY ticks) on the vanilla goals.
+
+Baseline in the same run: the ablated controller (no image sense) in the same rollout.
+``run(checkpoint=...)`` uses a given MVAE checkpoint (default: the controller's).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+import maic_jax  # noqa: E402,F401
+from maic_jax import panda, precision, rollout  # noqa: E402
+from maic_jax import plant as plant_lib  # noqa: E402
+from maic_jax import scenarios as scen  # noqa: E402
+from maic_jax.controllers import get  # noqa: E402
+from maic_jax.controllers import maic_vae as mv  # noqa: E402
+from maic_jax.senses import camera as camera_lib  # noqa: E402
+from maic_jax.senses import mvae  # noqa: E402
+from maic_jax.types import Goal, Obs  # noqa: E402
+
+
+def _median_us(f, *args, n: int = 50) -> float:
+    jax.block_until_ready(f(*args))
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1e6)
+
+
+def _mjx_ray_camera(mj_model, size: int):
+    """The same frame's depth mask by mjx.ray (per-ray vmap) for the speed comparison."""
+    geo = camera_lib.camera_geometry(mj_model, size)
+    model = mjx.put_model(mj_model)
+
+    def frame(q):
+        data = mjx.make_data(model).replace(qpos=jnp.zeros(model.nq, q.dtype).at[:7].set(q))
+        data = mjx.kinematics(model, data)
+        o = jnp.asarray(geo.origin, q.dtype)
+        d = jnp.asarray(geo.ray_dirs, q.dtype)
+        dist, _ = jax.vmap(lambda v: mjx.ray(model, data, o, v))(d)
+        return (dist >= 0).reshape(size, size)
+
+    return frame
+
+
+def run(quick: bool = False, checkpoint: str | None = None, rollouts: bool = True) -> dict:
+    precision.configure()
+    dtype = precision.float_dtype()
+    if checkpoint is not None:
+        os.environ["MAIC_JAX_MVAE"] = checkpoint
+    try:
+        params = mv.default_params()
+    except mvae.CheckpointError as e:
+        return {"skipped": str(e), "platform": jax.default_backend()}
+    size = params.model.cfg.image_size
+    plant = plant_lib.make_plant()
+    cam = camera_lib.make_camera(plant.mj_model, size)
+    q = jnp.asarray(panda.HOME, dtype)
+    obs = Obs(q=q, dq=jnp.zeros(7, dtype), image=cam(q).astype(dtype))
+    gq = jnp.asarray(panda.GOALS[0], dtype)
+    goal = Goal(q=gq, image=cam(gq).astype(dtype))
+    state = jax.jit(mv.init)(params, obs)
+    n = 20 if quick else 100
+    out: dict = {
+        "platform": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
+        "dtype": str(jnp.dtype(dtype)),
+        "image_size": size,
+        "latent": params.model.cfg.latent,
+        "mvae_params": mvae.param_count(params.model.params),
+        "image_decoder_params": mvae.param_count(params.model.params["dec_v"]),
+        "slow_every": mv.SLOW_EVERY,
+    }
+    out["fast_step_us"] = _median_us(jax.jit(mv.step), params, state, obs, goal, n=n)
+    out["slow_step_us"] = _median_us(jax.jit(mv.slow_step), params, state, obs, goal, n=n)
+    out["camera_us"] = _median_us(jax.jit(cam), q, n=n)
+    out["camera_mjx_ray_us"] = _median_us(
+        jax.jit(_mjx_ray_camera(plant.mj_model, size)), q, n=max(5, n // 10)
+    )
+
+    def full_tick(p, s, o, g):
+        o = o._replace(image=cam(o.q).astype(o.q.dtype))
+        return mv.step(p, mv.slow_step(p, s, o, g), o, g)
+
+    out["tick_with_vision_us"] = _median_us(jax.jit(full_tick), params, state, obs, goal, n=n)
+    _partial(out)
+
+    if not rollouts:
+        return out
+    sc = scen.quick(scen.get("vanilla"))
+    dur = 0.2 if quick else 1.0
+    batches = (1, 8) if quick else ((1, 16) if out["platform"] == "cpu" else (1, 1024))
+    thr = {}
+    for name in ("maic-vae", "maic-vae-ablated"):
+        ctrl = get(name)
+        p = params if name == "maic-vae" else params._replace(use_image=0.0)
+        tm = rollout.timing(sc, plant.dt, dur, 10, ctrl.slow_every)
+        runner = rollout.make_runner(plant, ctrl, tm, camera=cam, log=False)
+        goals = rollout.make_goals(sc, ctrl.senses, dtype, cam)
+        thr[name] = {}
+        for b in batches:
+            keys = jax.random.split(jax.random.PRNGKey(0), 2 * b)
+            dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys[:b])
+            q0 = jnp.asarray(sc.start, dtype)
+            args = (p, dists, keys[b:], plant.model, goals, q0)
+            t = time.perf_counter()
+            jax.block_until_ready(runner(*args).acc)
+            compile_s = time.perf_counter() - t
+            t = time.perf_counter()
+            res = runner(*args)
+            jax.block_until_ready(res.acc)
+            wall = time.perf_counter() - t
+            thr[name][str(b)] = {
+                "arm_steps_per_s": b * tm.n_steps / wall,
+                "first_call_s": compile_s,
+                "diverged": int(np.sum(np.asarray(res.flags["diverged"]))),
+            }
+            _partial(out | {"rollout": thr})
+    out["rollout"] = thr
+    out["rollout_duration_s"] = dur
+    return out
+
+
+def _partial(out: dict) -> None:
+    """Write what is measured so far to $BENCH_VAE_PARTIAL (survives a timeout)."""
+    path = os.environ.get("BENCH_VAE_PARTIAL")
+    if path:
+        import json
+
+        with open(path, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(
+        json.dumps(
+            run(
+                quick="--quick" in sys.argv,
+                rollouts="--no-rollouts" not in sys.argv,
+                checkpoint=next(
+                    (a.split("=", 1)[1] for a in sys.argv if a.startswith("--checkpoint=")), None
+                ),
+            ),
+            indent=1,
+        )
+    )

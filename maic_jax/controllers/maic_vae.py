@@ -1,0 +1,354 @@
+"""MAIC-VAE (paper section "MAIC-VAE"), registered as ``maic-vae`` and ``maic-vae-ablated``.
+
+Belief: the MVAE's shared latent ``z`` (L,) with ``mu = g_q(z)`` (eq:g_q_vae), plus the
+proprioceptive higher orders ``mu'``, ``mu''`` (7,) each (the paper: "we track both the
+multimodal shared latent space z and the higher orders of the proprioceptive state").
+One free energy (:mod:`maic_jax.free_energy`), readings x = {q, dq, image}::
+
+    F = 1/2 P_q |q - g_q(z)|^2 + 1/2 P_dq |dq - mu'|^2                       joints
+      + 1/2 sum_p Pi_p (x_v - g_v(z))_p^2                                    image (eq:g_i_vae)
+      + 1/2 P_mu |mu' + g_q(z) - q_d|^2 + 1/2 P_mu' |mu'' + mu'|^2          goal prior, f = q_d - mu
+      + 1/2 sum_p Pi_d,p (x_vd - g_v(z))_p^2                                 goal image
+    Pi = (1 + mask) / var_v,  Pi_d = (1 + mask) / var_vd,  mask = the MVAE's precision mask
+
+Belief flow = ``free_energy.belief_flow`` (autodiff through both decoders), rates per term
+(k_q joints, k_v image and goal image, k_mu goal prior and dq), which is eq:up_z_vae for
+z and eq:mu'_GP, eq:mu''_GP for the higher orders::
+
+    z'   = - gamma [k_q J_q^T P_q (g_q - q) + k_v J_v^T Pi (g_v - x_v) + k_mu J_q^T P_mu eps_mu
+                    + k_v J_v^T Pi_d (g_v - x_vd)]
+    mu'' = D-shift:  d mu'/dt = mu'' - k_mu [P_dq (mu' - dq) + P_mu eps_mu + P_mu' eps_mu']
+                     d mu''/dt = - k_mu P_mu' eps_mu'
+    eps_mu = mu' + g_q(z) - q_d,  eps_mu' = mu'' + mu'    (J_q = dg_q/dz, J_v = dg_v/dz)
+
+``gamma`` (``latent_gain``): the latent's units are whatever training made them, so the
+paper's rates (tuned for its network) have no meaning in z. We express the z flow in joint
+units: gamma = 7 / trace(J_q J_q^T), averaged over latents of the paper's goals, so that a
+rate k moves mu = g_q(z) about as fast as in MAIC-GP's eq:up_me_gp. There is no D z term:
+the paper has no z', z'' ("we do not have access to the high-order generalized coordinates
+of the latent space").
+
+Action, eq:fin_action_MVAE (joints errors only, dx/da = I as the paper)::
+
+    tau <- tau - dt k_a (P_q (q - g_q(z)) + P_dq (dq - mu'))     (free_energy.action_flow)
+
+Multi-rate (camera rate). The image terms need the 128x128 decoder and its VJP; they run in
+:func:`slow_step`, every ``SLOW_EVERY`` ticks (the camera rate: SLOW_EVERY = 20 ticks =
+50 Hz by default; 10/20/40 = 100/50/25 Hz), which stores the visual drive
+``-gamma k_v grad_z F_image`` (at the frame's z). The 1 kHz :func:`step` adds the held
+drive to its own joint-space flow: the proprioceptive loop never waits for vision.
+
+Ablation (``ablated_params``): ``use_image = 0`` removes the image and goal-image terms (the
+slow step then skips the decoder); everything else is equal.
+
+Bad readings: a tick whose reading or update is not finite holds the last good belief and
+torque and counts it in ``State.n_bad``; the torque is always finite and within TAU_MAX.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from maic_jax import free_energy as fe
+from maic_jax import panda
+from maic_jax.senses import mvae
+from maic_jax.types import Goal, Obs
+
+SENSES: tuple[str, ...] = ("image",)
+#: Senses per params factory, for a registry that reads it (the ablation needs no camera).
+SENSES_BY_FACTORY: dict[str, tuple[str, ...]] = {"ablated_params": ()}
+#: Camera rate: ticks between camera frames / visual updates (20 ticks = 50 Hz at 1 kHz).
+#: Must divide 10 or be a multiple of 10 (the rollout's log period).
+SLOW_EVERY: int = 20
+#: Where :func:`default_params` looks for the trained MVAE (env ``MAIC_JAX_MVAE`` wins).
+#: Curvature of the image term relative to the joints term (see :func:`image_variance`).
+IMAGE_RATIO = 0.5
+#: Gauss-Newton steps fitting z to the first joint reading in :func:`init`.
+INIT_ITERS = 20
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "mvae"
+
+
+class Params(NamedTuple):
+    """MAIC-VAE parameters (variances, not precisions; scalars or (7,) per joint).
+
+    model: the trained MVAE (decoders g_v, g_q; precision mask). var_q, var_dq: Sigma_q,
+    Sigma_dq. var_mu, var_dmu: Sigma_mu, Sigma_mu'. var_v, var_vd: image and goal-image
+    variance scales (per pixel var / (1 + mask)). k_q, k_v, k_mu: belief rates (1/s).
+    k_a: action rate. latent_gain: gamma (module doc). use_image: 1 (MAIC-VAE) or 0
+    (ablated). dt: Euler step (s).
+    """
+
+    model: mvae.Model
+    var_q: ArrayLike
+    var_dq: ArrayLike
+    var_mu: ArrayLike
+    var_dmu: ArrayLike
+    var_v: ArrayLike
+    var_vd: ArrayLike
+    k_q: ArrayLike
+    k_v: ArrayLike
+    k_mu: ArrayLike
+    k_a: ArrayLike
+    latent_gain: ArrayLike
+    use_image: ArrayLike
+    dt: ArrayLike
+
+
+class State(NamedTuple):
+    """z (L,) latent; mu_hi (2, 7) = [mu', mu'']; tau (7,) Nm; drive (L,) the held visual
+    z flow; n_bad () ticks with a non-finite reading or update."""
+
+    z: Float[Array, " latent"]
+    mu_hi: Float[Array, "2 7"]
+    tau: Float[Array, "7"]
+    drive: Float[Array, " latent"]
+    n_bad: Array
+
+
+def latent_gain(model: mvae.Model, qs: np.ndarray | None = None) -> float:
+    """gamma = 7 / mean trace(J_q J_q^T) over latents encoded from joint configurations."""
+    qs = panda.GOALS if qs is None else np.asarray(qs)
+    tr = []
+    for q in qs:
+        z = mvae.encode(model, None, jnp.asarray(q, jnp.float32))
+        jac = jax.jacfwd(lambda z_: mvae.decode_joints(model, z_))(z)
+        tr.append(float(jnp.sum(jac**2)))
+    return float(panda.N_JOINTS / np.mean(tr))
+
+
+def image_variance(
+    model: mvae.Model,
+    ratio: float = IMAGE_RATIO,
+    var_q: float = 3.0,
+    k_q: float = 18.67,
+    k_v: float = 0.2,
+) -> float:
+    """var_v such that the image term's curvature in z is ``ratio`` times the joints term's:
+
+        k_v tr(J_v^T W J_v) / var_v = ratio k_q tr(J_q^T J_q) / var_q,   W = diag(1 + mask)
+
+    averaged over latents of the paper's goals. The paper sets Sigma_v to "the variances of
+    the training dataset"; per pixel that is the mask W (up to scale), and this fixes the
+    scale, which otherwise depends on the number of pixels and on the decoder.
+    """
+    w = 1.0 + model.stats.mask
+    tv, tq = [], []
+    for q in panda.GOALS:
+        z = mvae.encode(model, None, jnp.asarray(q, jnp.float32))
+        jv = jax.jacfwd(lambda z_: mvae.decode_image(model, z_))(z)  # (H, W, L)
+        jq = jax.jacfwd(lambda z_: mvae.decode_joints(model, z_))(z)
+        tv.append(float(jnp.sum(w[..., None] * jv**2)))
+        tq.append(float(jnp.sum(jq**2)))
+    return float(k_v * np.mean(tv) * var_q / (ratio * k_q * np.mean(tq)))
+
+
+def make_params(model: mvae.Model, **overrides) -> Params:
+    """Params for a trained MVAE: the paper's variances and rates (k_a: the authors'
+    code's 900), var_v from :func:`image_variance`; ``overrides`` replace any field."""
+    var_v = image_variance(model)
+    p = Params(
+        model=model,
+        var_q=3.0,
+        var_dq=3.0,
+        var_mu=5.0,
+        var_dmu=5.0,
+        var_v=var_v,
+        var_vd=var_v,
+        k_q=18.67,
+        k_v=0.2,
+        k_mu=18.67,
+        k_a=900.0,
+        latent_gain=latent_gain(model),
+        use_image=1.0,
+        dt=0.001,
+    )
+    p = p._replace(**overrides)
+    return validate_params(p)
+
+
+def checkpoint_path() -> Path:
+    return Path(os.environ.get("MAIC_JAX_MVAE", DEFAULT_CHECKPOINT))
+
+
+def default_params() -> Params:
+    """MAIC-VAE with the trained MVAE at :func:`checkpoint_path`."""
+    return make_params(mvae.load_model(checkpoint_path()))
+
+
+def ablated_params() -> Params:
+    """MAIC-VAE without the image sense (the paper's ablation)."""
+    return default_params()._replace(use_image=0.0)
+
+
+def validate_params(p: Params) -> Params:
+    if not isinstance(p.model, mvae.Model):
+        raise ValueError("maic-vae: params.model must be a maic_jax.senses.mvae.Model")
+    for name in Params._fields:
+        if name == "model":
+            continue
+        v = np.asarray(getattr(p, name), dtype=float)
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"maic-vae: parameter {name} must be finite, got {v}")
+        if name.startswith(("var_", "k_")) or name in ("dt", "latent_gain"):
+            if np.any(v <= 0):
+                raise ValueError(f"maic-vae: parameter {name} must be > 0, got {v}")
+    if np.any((np.asarray(p.use_image) != 0) & (np.asarray(p.use_image) != 1)):
+        raise ValueError(f"maic-vae: use_image must be 0 or 1, got {p.use_image}")
+    return p
+
+
+# ----------------------------------------------------------------------------- generative model
+def _g_q(p: Params, z):
+    return mvae.decode_joints(p.model, z)
+
+
+def _g_v(p: Params, z):
+    return mvae.decode_image(p.model, z)
+
+
+def _coords(p: Params, belief):
+    """Generalised joint coordinates [g_q(z), mu', mu''] (3, 7)."""
+    return jnp.concatenate([_g_q(p, belief["z"])[None], belief["mu_hi"]], axis=0)
+
+
+def joint_modalities(p: Params) -> tuple[fe.Modality, ...]:
+    return (
+        fe.Modality("q", lambda b: _g_q(p, b["z"]), p.var_q, p.k_q, p.k_a, fe.IDENTITY),
+        fe.Modality("dq", lambda b: b["mu_hi"][0], p.var_dq, p.k_mu, p.k_a, fe.IDENTITY),
+    )
+
+
+def joint_priors(p: Params) -> tuple[fe.Prior, ...]:
+    return fe.generalised_priors(
+        lambda mu, goal: goal.q - mu,
+        (p.var_mu, p.var_dmu),
+        rate=p.k_mu,
+        coords=lambda b: _coords(p, b),
+    )
+
+
+def image_terms(p: Params):
+    """The image modality (eq:g_i_vae, no action: dx/da unknown) and the goal-image prior."""
+    mask = p.model.stats.mask
+    w = 1.0 + mask.astype(jnp.promote_types(mask.dtype, jnp.asarray(p.var_v).dtype))
+    img = fe.Modality("image", lambda b: _g_v(p, b["z"]), p.var_v / w, p.k_v, 1.0, None)
+    goal = fe.Prior("goal_image", lambda b, g: g.image - _g_v(p, b["z"]), p.var_vd / w, p.k_v)
+    return img, goal
+
+
+def _shift(belief):
+    """D on the belief: z has no higher order (no D z term); D [mu', mu''] = [mu'', 0]."""
+    return {"z": jnp.zeros_like(belief["z"]), "mu_hi": fe.shift(belief["mu_hi"])}
+
+
+def _belief(state: State) -> dict:
+    return {"z": state.z, "mu_hi": state.mu_hi}
+
+
+# ----------------------------------------------------------------------------- controller
+def init(params: Params, obs: Obs) -> State:
+    """z from the encoder (image and joints, or joints only when ablated or no image), then
+    ``INIT_ITERS`` Gauss-Newton steps on |g_q(z) - q|^2; mu' = dq, mu'' = 0, tau = 0."""
+    dtype = obs.q.dtype
+    z_j = mvae.encode(params.model, None, obs.q, dtype)
+    _check_image(params, obs.image)
+    if obs.image is not None:
+        z_b = mvae.encode(params.model, obs.image, obs.q, dtype)
+        z = jnp.where(jnp.asarray(params.use_image) > 0, z_b, z_j)
+    else:
+        z = z_j
+
+    def gn(z, _):
+        r = _g_q(params, z) - obs.q
+        jac = jax.jacfwd(lambda z_: _g_q(params, z_))(z)  # (7, L)
+        lam = 1e-3 * jnp.trace(jac @ jac.T) / panda.N_JOINTS
+        dz = jac.T @ jnp.linalg.solve(jac @ jac.T + lam * jnp.eye(panda.N_JOINTS, dtype=dtype), r)
+        return z - dz, None
+
+    z, _ = jax.lax.scan(gn, z, None, length=INIT_ITERS)
+    n = panda.N_JOINTS
+    return State(
+        z=z,
+        mu_hi=jnp.stack([obs.dq, jnp.zeros((n,), dtype)]),
+        tau=jnp.zeros((n,), dtype),
+        drive=jnp.zeros_like(z),
+        n_bad=jnp.zeros((), jnp.int32),
+    )
+
+
+def visual_drive(params: Params, state: State, obs: Obs, goal: Goal) -> Array:
+    """-gamma grad_z (k_v F_image + k_v F_goal_image) at the current z (autodiff, VJP of g_v)."""
+    img, goal_prior = image_terms(params)
+    priors = (goal_prior,) if goal.image is not None else ()
+    flow = fe.belief_flow(_belief(state), {"image": obs.image}, goal, (img,), priors, shift=None)
+    return params.latent_gain * flow["z"]
+
+
+def _check_image(params: Params, image) -> None:
+    s = params.model.cfg.image_size
+    if image is not None and tuple(image.shape) != (s, s):
+        raise ValueError(
+            f"maic-vae: the MVAE expects {s}x{s} images, the camera gives {tuple(image.shape)}; "
+            f"use make_camera(mj_model, size={s}) or a checkpoint for this size"
+        )
+
+
+def slow_step(params: Params, state: State, obs: Obs, goal: Goal) -> State:
+    """Camera-rate update: recompute the held visual drive from the new frame."""
+    if obs.image is None:
+        return state
+    _check_image(params, obs.image)
+    on = jnp.asarray(params.use_image) > 0
+    drive = jax.lax.cond(
+        on,
+        lambda: visual_drive(params, state, obs, goal).astype(state.z.dtype),
+        lambda: jnp.zeros_like(state.z),
+    )
+    ok = jnp.all(jnp.isfinite(drive))
+    return state._replace(drive=jnp.where(ok, drive, 0.0), n_bad=state.n_bad + (~ok))
+
+
+def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
+    """One 1 kHz tick: joint-space belief flow + held visual drive, then the action."""
+    x = {"q": obs.q, "dq": obs.dq}
+    mods = joint_modalities(params)
+    belief = _belief(state)
+    flow = fe.belief_flow(belief, x, goal, mods, joint_priors(params), shift=_shift)
+    dt = params.dt
+    z = state.z + dt * (params.latent_gain * flow["z"] + state.drive)
+    mu_hi = state.mu_hi + dt * flow["mu_hi"]
+    new_belief = {"z": z, "mu_hi": mu_hi}
+    tau = state.tau + dt * fe.action_flow(new_belief, x, state.tau, mods)
+    tau_max = jnp.asarray(panda.TAU_MAX, tau.dtype)
+    tau = jnp.clip(tau, -tau_max, tau_max)
+    ok = (
+        jnp.all(jnp.isfinite(obs.q))
+        & jnp.all(jnp.isfinite(obs.dq))
+        & jnp.all(jnp.isfinite(z))
+        & jnp.all(jnp.isfinite(mu_hi))
+        & jnp.all(jnp.isfinite(tau))
+    )
+    new = State(
+        z=jnp.where(ok, z, state.z),
+        mu_hi=jnp.where(ok, mu_hi, state.mu_hi),
+        tau=jnp.where(ok, tau, state.tau),
+        drive=state.drive,
+        n_bad=state.n_bad + (~ok).astype(jnp.int32),
+    )
+    return new, new.tau
+
+
+def readout(params: Params, state: State, obs: Obs) -> dict:
+    """mu_q = g_q(z); image_err = ||x_v - g_v(z)||_F (the paper's image reconstruction error);
+    z, the latent (logged, so predicted images can be decoded afterwards)."""
+    out = {"mu_q": _g_q(params, state.z), "z": state.z}
+    if obs.image is not None:
+        out["image_err"] = jnp.sqrt(jnp.sum((obs.image - _g_v(params, state.z)) ** 2))
+    return out
