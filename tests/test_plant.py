@@ -170,7 +170,8 @@ def test_pushes_only_inside_their_windows():
     for seed in range(3):
         dist = S.sample_disturbance(sc, plant, jax.random.PRNGKey(seed), jnp.float64)
         t = jnp.arange(0.0, sc.duration_s, 0.01)
-        f = jax.vmap(lambda tt: P.push_force(dist, tt, plant.mj_model.nbody, jnp.float64))(t)
+        force = lambda tt, dist=dist: P.push_force(dist, tt, plant.mj_model.nbody, jnp.float64)
+        f = jax.vmap(force)(t)
         active = np.abs(np.asarray(f)).sum(axis=(1, 2)) > 0
         wins = sc.push_windows()
         inside = np.zeros_like(active)
