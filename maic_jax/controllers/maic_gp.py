@@ -52,10 +52,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float
 
 from maic_jax import free_energy as fe
 from maic_jax import panda
+from maic_jax.controllers import aic
 from maic_jax.controllers.aic import all_finite
 from maic_jax.senses import gp as gp_lib
 from maic_jax.types import Goal, Obs
@@ -86,12 +87,9 @@ class Params(NamedTuple):
     dt: ArrayLike
 
 
-class State(NamedTuple):
-    """mu: (3, 7) = [mu, mu', mu'']; tau: (7,) Nm; n_bad: () ticks held on a bad reading."""
-
-    mu: Float[Array, "3 7"]
-    tau: Float[Array, "7"]
-    n_bad: Int[Array, ""]
+#: The AIC's state (mu (3, 7) = [mu, mu', mu''], tau (7,), n_bad ()): MAIC-GP adds a sense,
+#: not a state.
+State = aic.State
 
 
 _PAPER = dict(
