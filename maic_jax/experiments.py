@@ -63,7 +63,7 @@ def run_group(
     camera = _camera_for(controller, plant)
     tm = rollout.timing(scs[0], plant.dt, duration_s, block=controller.slow_every)
     dists, keys = [], []
-    for i, sc in enumerate(scs):
+    for sc in scs:
         # per scenario its own seeded stream, independent of the grouping
         k = jax.random.fold_in(jax.random.PRNGKey(seed), scen.SCENARIO_IDS[sc.name])
         k_dist, k_arm = jax.random.split(k)
@@ -73,7 +73,6 @@ def run_group(
             )
         )
         keys.append(jax.random.split(k_arm, n_arms))
-        del i
     dist = jax.tree.map(lambda *x: jnp.concatenate(x), *dists)
     key = jnp.concatenate(keys)
     goals = rollout.make_goals(scs[0], controller.senses, dtype, camera)
