@@ -39,7 +39,10 @@ def mjx_throughput(batch: int, n_steps: int, dtype) -> float:
     kk, dd = jnp.asarray(K, dtype), jnp.asarray(D, dtype)
 
     def one(key):
-        st = P.init(plant, model, jnp.asarray(panda.HOME, dtype), key)
+        # a distinct start per arm: arms that did not depend on the batched input would be
+        # computed once by vmap (unbatched) and the throughput would be fake
+        q0 = jnp.asarray(panda.HOME, dtype) + 1e-3 * jax.random.normal(key, (7,), dtype)
+        st = P.init(plant, model, q0, key)
 
         def body(s, _):
             q, dq = P.true_state(s)
