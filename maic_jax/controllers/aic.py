@@ -179,6 +179,15 @@ def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Arr
     # a bad tick's readings are replaced by the belief, so every value stays finite
     x = {"q": jnp.where(good, obs.q, state.mu[0]), "dq": jnp.where(good, obs.dq, state.mu[1])}
     modalities, priors = model(params)
+    return flow_step(params, state, x, goal, modalities, priors, good)
+
+
+def flow_step(params, state: State, x: dict, goal: Goal, modalities, priors, good: Array):
+    """Integrate the belief then the action flow for one tick (shared with MAIC-GP).
+
+    ``x`` holds finite readings; ``good`` says whether they were the real ones. A tick whose
+    readings or result are not finite holds the last belief and torque and is counted.
+    """
     b = tuple(state.mu)  # the orders as a tuple: see free_energy's note on speed
     b_dot = fe.belief_flow(b, x, goal, modalities, priors)
     b = tuple(bi + params.dt * di for bi, di in zip(b, b_dot, strict=True))

@@ -189,11 +189,8 @@ def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]
     return modalities, priors
 
 
-def init(params: Params, obs: Obs) -> State:
-    """mu = q, mu' = dq, mu'' = 0, tau = 0."""
-    del params
-    mu = jnp.stack([obs.q, obs.dq, jnp.zeros_like(obs.q)])
-    return State(mu=mu, tau=jnp.zeros_like(obs.q), n_bad=jnp.zeros((), jnp.int32))
+#: mu = q, mu' = dq, mu'' = 0, tau = 0: the AIC's initial belief.
+init = aic.init
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
@@ -209,17 +206,7 @@ def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Arr
         "ee": jnp.where(good, obs.ee, jnp.zeros_like(obs.ee)),
     }
     modalities, priors = model(params)
-    b = tuple(state.mu)  # the orders as a tuple: see free_energy's note on speed
-    b_dot = fe.belief_flow(b, x, goal, modalities, priors)
-    b = tuple(bi + params.dt * di for bi, di in zip(b, b_dot, strict=True))
-    tau = state.tau + params.dt * fe.action_flow(b, x, state.tau, modalities)
-    tau_max = jnp.asarray(panda.TAU_MAX, tau.dtype)
-    tau = jnp.clip(tau, -tau_max, tau_max)
-    mu = jnp.stack(b)
-    ok = good & all_finite(mu, tau)
-    mu = jnp.where(ok, mu, state.mu)
-    tau = jnp.where(ok, tau, state.tau)
-    return State(mu=mu, tau=tau, n_bad=state.n_bad + (~ok).astype(jnp.int32)), tau
+    return aic.flow_step(params, state, x, goal, modalities, priors, good)
 
 
 def readout(params: Params, state: State, obs: Obs) -> dict[str, Array]:
