@@ -72,7 +72,7 @@ def throughput(name: str, batch: int, n_steps: int) -> dict:
 def run(quick: bool = False, controllers=("aic", "maic-gp", "maic-vae"), batches=None) -> dict:
     gpu = jax.default_backend() != "cpu"
     if batches is None:
-        batches = [1, 8] if quick else ([1, 1024, 8192, 32768, 131072] if gpu else [1, 16, 128])
+        batches = [1, 8] if quick else ([1, 131072] if gpu else [1, 16, 128])
     n_steps = 200 if quick else 1000
     base = numpy_aic_baseline(2000 if quick else 10000)
     rows, errors = [], {}
@@ -80,9 +80,9 @@ def run(quick: bool = False, controllers=("aic", "maic-gp", "maic-vae"), batches
     for name in controllers:
         if name not in present:
             continue
-        for b in batches:
+        for b in batches + ([1024] if gpu and name == "maic-vae" else []):
             # images cost far more than the plant: cap the image batch on CPU
-            if name == "maic-vae" and not gpu and b > 16:
+            if name == "maic-vae" and b > (1024 if gpu else 16):
                 continue
             try:
                 r = throughput(name, b, n_steps)

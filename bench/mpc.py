@@ -132,7 +132,8 @@ def run(quick: bool = False) -> dict:
     dtype = precision.float_dtype()
     params = mpc.default_params()
     n = 20 if quick else 100
-    sizes = (1, 8) if quick else (1, 8, 64)
+    gpu = jax.default_backend() != "cpu"
+    sizes = (1, 8) if quick else ((1, 8, 64, 1024, 8192) if gpu else (1, 8, 64))
     single = _single(params, n, dtype)
     return {
         "platform": platform.platform(),

@@ -79,14 +79,15 @@ def c_mujoco_baseline(n_steps: int) -> float:
 
 def mjx_rows(batches, n_steps) -> list[dict]:
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-    return [
-        {
-            "dtype": jnp.dtype(dtype).name,
-            "batch": b,
-            "arm_steps_per_s": mjx_throughput(b, n_steps, dtype),
-        }  # fmt: skip
-        for b in batches
-    ]
+    rows = []
+    for b in batches:
+        try:
+            r = mjx_throughput(b, n_steps, dtype)
+        except Exception as e:  # out of device memory at the top sizes: stop, report it
+            rows.append({"dtype": jnp.dtype(dtype).name, "batch": b, "error": str(e)[:200]})
+            break
+        rows.append({"dtype": jnp.dtype(dtype).name, "batch": b, "arm_steps_per_s": r})
+    return rows
 
 
 def run(quick: bool = False) -> dict:
@@ -95,7 +96,7 @@ def run(quick: bool = False) -> dict:
     if quick:
         batches = [1, 16]
     elif gpu:
-        batches = [1, 1024, 8192, 32768, 65536, 131072]
+        batches = [1, 8192, 131072, 524288]
     else:
         batches = [1, 16, 128, 1024]
     rows = mjx_rows(batches, n_steps)

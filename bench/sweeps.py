@@ -47,7 +47,8 @@ def run(
     from maic_jax import search_space as ss
 
     precision.configure()
-    batches = batches or ((1, 8) if quick else (1, 4, 16, 64))
+    gpu = jax.default_backend() != "cpu"
+    batches = batches or ((1, 8) if quick else ((1, 1024, 8192) if gpu else (1, 4, 16, 64)))
     duration_s = duration_s or (0.2 if quick else 1.0)
     pb = sweep.make_problem(controller, "vanilla", quick=True, duration_s=duration_s)
     space = ss.SPACES.get(controller) or ss.auto_space(pb.base_params)
@@ -115,6 +116,9 @@ def gain_search_time(
         p = ss.to_params(space, pb.base_params, values[ids], broadcast=False)
         res = sweep.evaluate(pb, ids, params=p, batch_to=chunk, batched_fields=names)
         first.append(time.perf_counter() - t)
+        print(
+            f"gain search: chunk {len(first)} of {len(ids)} trials in {first[-1]:.1f} s", flush=True
+        )
         return {**{d.column: values[ids, j] for j, d in enumerate(space)}, **res}
 
     tmp = tempfile.mkdtemp() if out is None else out

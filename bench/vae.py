@@ -111,7 +111,7 @@ def run(quick: bool = False, checkpoint: str | None = None, rollouts: bool = Tru
         return out
     sc = scen.quick(scen.get("vanilla"))
     dur = 0.2 if quick else 1.0
-    batches = (1, 8) if quick else ((1, 16) if out["platform"] == "cpu" else (1, 1024))
+    batches = (1, 8) if quick else ((1, 16) if out["platform"] == "cpu" else (1024,))
     thr = {}
     for name in ("maic-vae", "maic-vae-ablated"):
         ctrl = get(name)

@@ -26,9 +26,20 @@ def _backend_started() -> bool:
         return True
 
 
+def _jaxlib_has_flag() -> bool:
+    """The flag exists up to jaxlib 0.10.x; jaxlib 0.11 removed it and aborts on it."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        major, minor = (int(v) for v in version("jaxlib").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return False
+    return (major, minor) < (0, 11)
+
+
 def ensure_cpu_flags() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" in flags:
+    if "xla_cpu_use_fusion_emitters" in flags or not _jaxlib_has_flag():
         return
     if _backend_started():
         warnings.warn(
