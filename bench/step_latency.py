@@ -1,7 +1,8 @@
-"""Latency of one jitted single-arm controller ``step`` on CPU, for every registered controller.
+"""Latency of one jitted single-arm controller ``step`` on the default device (CPU, or the
+GPU on a GPU machine), for every registered controller.
 
 For each name in :func:`maic_jax.controllers.names` (so controllers that land later are
-picked up unchanged): ``jax.jit(step)`` on the CPU device, with the arm at home and the
+picked up unchanged): ``jax.jit(step)`` on that device, with the arm at home and the
 goal q_d1; warm calls first, then ``n`` timed calls, each one ``block_until_ready`` and
 timed with ``time.perf_counter`` (state fed back, as in the loop). Reports median and p99
 in microseconds, and the same for ``slow_step`` where a controller has one. Readings a
@@ -11,11 +12,14 @@ is not part of the step). A controller that cannot be built here (e.g. missing t
 weights) is reported with its error instead of a figure.
 
 Baselines in the same run: ``dispatch_floor``, a jitted ``x + 1`` on a (7,) array (the
-fixed cost of calling any jitted function from Python here), and per controller
+fixed cost of calling any jitted function from Python here), ``dispatch_floor_packed``
+(two vectors in, two out: the floor of ``step_packed``), and per controller
 ``dispatch_same_pytrees``: a trivial jitted body with the controller's own params, state,
 obs and goal pytrees in and out (the cost of passing its leaves, which grows with their
 number). ``step_fixed_params``: the step with params baked into the compiled function, as a
-fixed-gain real-time loop would run it. The figures are wall-clock on a shared machine:
+fixed-gain real-time loop would run it. ``step_packed``: the same step through
+:mod:`maic_jax.realtime` (params baked, state and readings packed into one vector each).
+The figures are wall-clock on a shared machine:
 compare them only within one run.
 
 Target (issue 3): AIC and uAIC median <= 20 us.
@@ -36,7 +40,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from maic_jax import controllers, kinematics, panda  # noqa: E402
+from maic_jax import controllers, kinematics, panda, realtime  # noqa: E402
 from maic_jax.types import Goal, Obs  # noqa: E402
 
 TARGET_US = {"aic": 20.0, "uaic": 20.0}
@@ -65,10 +69,14 @@ def _readings(senses: tuple[str, ...], q: jax.Array, image_size: int = 128):
     return ee, image
 
 
+def _timing_device() -> jax.Device:
+    """The accelerator where there is one (its latency is the figure asked for), else CPU."""
+    return jax.devices()[0]
+
+
 def measure(name: str, n: int, warm: int) -> dict:
     ctrl = controllers.get(name)
-    cpu = jax.devices("cpu")[0]
-    with jax.default_device(cpu):
+    with jax.default_device(_timing_device()):
         params = ctrl.default_params()
         if ctrl.validate is not None:
             params = ctrl.validate(params)
@@ -88,6 +96,10 @@ def measure(name: str, n: int, warm: int) -> dict:
         out["step_fixed_params"] = _time_calls(
             lambda s: fixed(s[0], obs, goal), (state0, None), n, warm
         )
+        # packed for a real loop (maic_jax.realtime): one state vector, one readings vector
+        rt = realtime.make_packed_step(ctrl, params, obs, goal)
+        y = rt.pack(obs, goal)
+        out["step_packed"] = _time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm)
         # baseline: the same pytrees in and out through a trivial jitted body
         trivial = jax.jit(lambda p, s, o, g: (jax.tree.map(lambda v: v * 1, s), o.q * 1))
         out["dispatch_same_pytrees"] = _time_calls(
@@ -109,11 +121,15 @@ def measure(name: str, n: int, warm: int) -> dict:
 def run(quick: bool = False) -> dict:
     """Median / p99 latency (us) of one jitted step per controller; JSON-able."""
     n, warm = (300, 30) if quick else (3000, 200)
-    cpu = jax.devices("cpu")[0]
-    with jax.default_device(cpu):
+    dev = _timing_device()
+    with jax.default_device(dev):
         x = jnp.zeros(7)
         floor = jax.jit(lambda v: v + 1)
         baseline = _time_calls(floor, x, n, warm)
+        # the packed convention's floor: two vectors in, two out, no arithmetic to speak of
+        floor2 = jax.jit(lambda v, w: (v + 1, w[:7]))
+        w = jnp.zeros(21)
+        baseline_packed = _time_calls(lambda v: floor2(v, w)[0], x, n, warm)
     results = {}
     for name in controllers.names():
         try:
@@ -124,11 +140,12 @@ def run(quick: bool = False) -> dict:
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "device_kind": jax.devices()[0].device_kind,
-        "timed_on": cpu.device_kind,
+        "timed_on": dev.device_kind,
         "jax": jax.__version__,
         "x64": bool(jax.config.jax_enable_x64),
         "quick": quick,
         "dispatch_floor": baseline,
+        "dispatch_floor_packed": baseline_packed,
         "controllers": results,
     }
 
