@@ -22,7 +22,7 @@ from pathlib import Path
 import maic_jax  # noqa: F401  (XLA flags first)
 
 HERE = Path(__file__).resolve().parent
-SKIP = {"__main__", "render", "common"}
+SKIP = {"__main__", "render", "common", "gpu_partial"}
 
 
 def modules() -> list[str]:
@@ -35,10 +35,20 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default=None, help="comma list of benchmark names")
     ap.add_argument("--out", default=str(HERE / "results"))
     ap.add_argument("--render-only", action="store_true")
-    ap.add_argument("--docs", default=str(HERE.parent / "docs" / "benchmarks.md"))
+    ap.add_argument(
+        "--docs",
+        default=None,
+        help="page to render (default: docs/benchmarks.md for the default --out, else "
+        "<out>/benchmarks.md, so a scratch run never overwrites the project's page)",
+    )
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.docs is None:
+        default_out = out.resolve() == (HERE / "results").resolve()
+        args.docs = str(
+            HERE.parent / "docs" / "benchmarks.md" if default_out else out / "benchmarks.md"
+        )
     if not args.render_only:
         from maic_jax import precision
 

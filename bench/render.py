@@ -7,10 +7,13 @@ from pathlib import Path
 
 HEADER = """# Benchmarks
 
-Rendered by `python -m bench` from the JSON files in `bench/results/` (do not edit by hand;
-the narrative sections live in `docs/performance.md`). Every figure names its machine and
-device; ratios are against a baseline measured in the same run.
+Rendered by `python -m bench` from the JSON files in `bench/results/` (do not edit by hand).
+The first part, targets, attempts and floors, is `docs/performance.md` included verbatim; the
+rest is one section per JSON file. Every figure names its machine and device; ratios are
+against a baseline measured in the same run.
 """
+
+NARRATIVE = Path(__file__).resolve().parent.parent / "docs" / "performance.md"
 
 
 def _flat(d, prefix=""):
@@ -39,9 +42,26 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def _is_row_dict(v) -> bool:
+    """A dict of >= 2 dicts (controllers, batch sizes): one table row per key."""
+    return isinstance(v, dict) and len(v) >= 2 and all(isinstance(x, dict) for x in v.values())
+
+
+def _row_table(d: dict) -> str:
+    rows = [{"name": k, **dict(_flat(v))} for k, v in d.items()]
+    cols = list(dict.fromkeys(c for r in rows for c in r))
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    out += ["| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(out)
+
+
 def render(results_dir: Path, doc: Path) -> None:
     files = sorted(Path(results_dir).glob("*.json"))
     parts = [HEADER]
+    if NARRATIVE.exists():
+        parts.append(NARRATIVE.read_text())
+        parts.append("\n# Measured figures, one section per JSON file\n")
+    plot_at = len(parts)
     curves = {}
     for f in files:
         res = json.loads(f.read_text())
@@ -52,13 +72,15 @@ def render(results_dir: Path, doc: Path) -> None:
             f"x64={res.get('x64')}, {res.get('date')}. Command: `{res.get('command')}`\n"
         )
         for k, v in res.items():
+            if _is_row_dict(v):
+                parts.append(f"\n**{k}**\n\n" + _row_table(v) + "\n")
             if isinstance(v, list) and v and isinstance(v[0], dict):
                 parts.append(f"\n**{k}**\n\n" + _table(v) + "\n")
                 if all("batch" in r and "arm_steps_per_s" in r for r in v):
                     curves[f"{f.stem}:{k}"] = [(r["batch"], r["arm_steps_per_s"]) for r in v]
         scalars = [
             (k, v)
-            for k, v in _flat(res)
+            for k, v in _flat({k: v for k, v in res.items() if not _is_row_dict(v)})
             if k
             not in (
                 "platform",
@@ -96,6 +118,6 @@ def render(results_dir: Path, doc: Path) -> None:
         img.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(img)
         plt.close(fig)
-        parts.insert(1, "\n![throughput against batch size](img/throughput.png)\n")
+        parts.insert(plot_at, "\n![throughput against batch size](img/throughput.png)\n")
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text("\n".join(parts) + "\n")
