@@ -123,6 +123,8 @@ def _positive(kind, name):
 
 
 def _write_outputs(stage: _Staging, table, controllers, scenarios, config) -> None:
+    import numpy as np
+
     from maic_jax import metrics, plots
     from maic_jax import scenarios as scen
 
@@ -132,10 +134,16 @@ def _write_outputs(stage: _Staging, table, controllers, scenarios, config) -> No
     stage.path("metrics.csv").write_text(metrics.rows_csv(table.rows))
     md = [f"# maic table\n\nCommand: `{config['command']}`\n", "## Joint goal error [rad]\n"]
     md.append(metrics.table1_markdown(table.results, controllers, scenarios))
-    if any("perception_rmse_full" in r and r["perception_rmse_full"] == r["perception_rmse_full"]
-           for per in table.results.values() for r in per.values()):  # fmt: skip
-        md += ["\n## Joint perception error [rad]\n"]
-        md.append(metrics.table1_markdown(table.results, controllers, scenarios, "perception"))
+    sections = (
+        ("perception", "perception_rmse_full", "Joint perception error [rad]"),
+        ("ee", "ee_mean_full", "End-effector prediction error |ee_pred - FK(q)| [m]"),
+        ("image", "image_mean_full", "Image reconstruction error ||x_v - g_v(z)||_F"),
+    )
+    for error, key, title in sections:
+        if any(np.isfinite(r.get(key, np.nan)) for per in table.results.values()
+               for r in per.values()):  # fmt: skip
+            md += [f"\n## {title}\n"]
+            md.append(metrics.table1_markdown(table.results, controllers, scenarios, error))
     pairs = [p for p in ABLATIONS if p[0] in controllers and p[1] in controllers]
     if pairs and "vanilla" in scenarios:
         md += ["\n## Ablation (vanilla, full experiment)\n", metrics.ablation_markdown(
@@ -148,6 +156,11 @@ def _write_outputs(stage: _Staging, table, controllers, scenarios, config) -> No
         if config.get("quick"):
             windows = scen.quick(sc).push_windows() if sc.pushes is not None else None
         plots.goal_error_figure(table.curves[s], f"{s}", stage.path(f"goal_error_{s}.png"), windows)
+    for s, per in (table.strips or {}).items():
+        for c, (t, observed, predicted) in per.items():
+            title = f"{c}, {s}: camera (top) and predicted image g_v(z) (bottom), arm 0"
+            path = stage.path(f"image_strip_{s}_{c}.png")
+            plots.image_strip_figure(t, observed, predicted, title, path)
 
 
 def cmd_table(args) -> int:

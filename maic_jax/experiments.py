@@ -26,6 +26,9 @@ class TableResult(NamedTuple):
     rows: list[dict[str, Any]]  # per-arm rows (CSV)
     curves: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]  # scenario -> controller
     seconds: dict[str, float]  # controller -> wall time
+    # scenario -> controller -> (t (n,), observed (n, S, S), predicted (n, S, S)): arm 0 of
+    # each image controller, for the paper's strip of predicted images along a trajectory
+    strips: dict[str, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]] | None = None
 
 
 def _camera_for(controller, plant):
@@ -34,6 +37,21 @@ def _camera_for(controller, plant):
     from maic_jax.senses import camera as camera_lib
 
     return camera_lib.make_camera(plant.mj_model)
+
+
+def image_strip(controller, params, sc: scen.Scenario, logs: Mapping, n: int = 8):
+    """(t, observed, predicted) at ``n`` log ticks of arm 0: the camera image of the true
+    pose and the belief's decoded image g_v(z) (the controller logs its latent ``z``)."""
+    from maic_jax.controllers import maic_vae
+
+    t = np.asarray(logs["t"])[0]
+    idx = np.linspace(0, t.size - 1, n).round().astype(int)
+    q = jnp.asarray(np.asarray(logs["q"])[0, idx])
+    z = jnp.asarray(np.asarray(logs["z"])[0, idx])
+    camera = _camera_for(controller, scen.build_plant(sc))
+    observed = jax.vmap(camera)(q)
+    predicted = jax.vmap(lambda zz: maic_vae.predicted_image(params, zz))(z)
+    return t[idx], np.asarray(observed), np.asarray(predicted)
 
 
 def _group(scs: Sequence[scen.Scenario]) -> list[list[scen.Scenario]]:
@@ -112,6 +130,7 @@ def run_table(
     rows: list = []
     curves: dict = {s.name: {} for s in scs}
     seconds: dict = {}
+    strips: dict = {s.name: {} for s in scs}
     for ctrl in ctrls:
         t0 = time.perf_counter()
         p = (params or {}).get(ctrl.name)
@@ -128,7 +147,10 @@ def run_table(
                 results[ctrl.name][sc.name] = metrics.aggregate(per_arm)
                 rows += metrics.per_arm_rows(ctrl.name, sc.name, per_arm)
                 curves[sc.name][ctrl.name] = plots.mean_abs_goal_error(logs, sc.goals_array)
+                if "image" in ctrl.senses and "z" in logs:
+                    strips[sc.name][ctrl.name] = image_strip(ctrl, p, sc, logs)
         seconds[ctrl.name] = time.perf_counter() - t0
     # keep the scenario order asked for
     results = {c: {s.name: results[c][s.name] for s in scs} for c in results}
-    return TableResult(results=results, rows=rows, curves=curves, seconds=seconds)
+    strips = {s: v for s, v in strips.items() if v}
+    return TableResult(results=results, rows=rows, curves=curves, seconds=seconds, strips=strips)

@@ -1,4 +1,5 @@
-"""Figures like the paper's: mean absolute joint goal error over time per experiment."""
+"""Figures like the paper's: mean absolute joint goal error over time per experiment, and the
+strip of observed and predicted camera images along a trajectory."""
 
 from __future__ import annotations
 
@@ -39,6 +40,29 @@ def goal_error_figure(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def image_strip_figure(
+    t: np.ndarray, observed: np.ndarray, predicted: np.ndarray, title: str, path: str | Path
+) -> Path:
+    """Top row: camera images x_v at times ``t``; bottom row: the belief's prediction g_v(z)."""
+    n = len(t)
+    fig, axes = plt.subplots(2, n, figsize=(1.3 * n, 3.0), dpi=120, squeeze=False)
+    for j in range(n):
+        for i, (img, name) in enumerate(((observed[j], "camera"), (predicted[j], "g_v(z)"))):
+            ax = axes[i, j]
+            ax.imshow(np.asarray(img), cmap="gray", vmin=0.0, vmax=1.0)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if j == 0:
+                ax.set_ylabel(name, fontsize=8)
+        axes[0, j].set_title(f"{t[j]:.1f} s", fontsize=8)
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)

@@ -11,8 +11,11 @@ The scan is nested: an outer scan over log ticks (every ``log_every`` ticks, def
 memory. The Table 1 metrics are reduced on device while the arm runs: per phase
 (full, transient, steady) the count, sum and sum of squares of the joint goal error
 ``q - q_goal`` (every tick), and at log rate the same for the perception error
-``mu_q - q_obs``, the end-effector reconstruction error ``|ee_pred - FK(q_obs)|`` and the
-image reconstruction error, when the controller's ``readout`` provides them.
+``mu_q - q_true`` (against the true joint angles, not the reading: under sensor noise the
+belief is a filter, and its error is what the noise leaves in it), the end-effector
+reconstruction error ``|ee_pred - FK(q_true)|`` and the image reconstruction error
+``||x_v - g_v(z)||_F`` (against the frame the controller was given), when the controller's
+``readout`` provides them.
 """
 
 from __future__ import annotations
@@ -205,19 +208,19 @@ def simulate(
         obs = read(ps, c.image)
         seg, mask = segment(ps.tick)
         ro = controller.readout(params, c.ctrl, obs)
+        q_true, _ = plant_lib.true_state(ps)
         acc = dict(c.acc)
         if "mu_q" in ro:
-            acc["perception"] = _accumulate(acc["perception"], ro["mu_q"] - obs.q, mask, True)
+            acc["perception"] = _accumulate(acc["perception"], ro["mu_q"] - q_true, mask, True)
         if "ee" in ro:
-            ee_obs = kinematics.flange_position(obs.q)
-            err = jnp.linalg.norm(ro["ee"] - ee_obs)[None]
+            ee_true = kinematics.flange_position(q_true)
+            err = jnp.linalg.norm(ro["ee"] - ee_true)[None]
             acc["ee"] = _accumulate(acc["ee"], err, mask, True)
         if "image_err" in ro:
             err = jnp.reshape(ro["image_err"], (1,))
             acc["image"] = _accumulate(acc["image"], err, mask, True)
         row = None
         if log:
-            q_true, _ = plant_lib.true_state(ps)
             row = {
                 "t": ps.tick.astype(dtype) * model.opt.timestep,
                 "q": q_true,

@@ -169,3 +169,30 @@ def test_bad_params_and_images_are_refused(model):
     p, s, obs, goal = _case(model, 0)
     with pytest.raises(ValueError, match="expects 32x32 images"):
         mv.slow_step(p, s, obs._replace(image=jnp.zeros((128, 128))), goal)
+
+
+def test_image_strip_pairs_camera_frames_with_decoded_beliefs(model, tmp_path):
+    """The table's strip: camera image of the logged true pose above g_v of the logged z."""
+    from maic_jax import controllers as registry
+    from maic_jax import experiments, plots
+    from maic_jax import scenarios as scen
+    from maic_jax.senses import camera as camera_lib
+
+    p = mv.make_params(model)
+    rng = np.random.default_rng(3)
+    n_logs = 21
+    logs = {
+        "t": (np.arange(n_logs) * 0.01)[None],
+        "q": (panda.HOME + 0.2 * rng.normal(size=(n_logs, 7)))[None],
+        "z": rng.normal(size=(1, n_logs, model.cfg.latent)),
+    }
+    sc = scen.get("vanilla")
+    t, observed, predicted = experiments.image_strip(registry.get("maic-vae"), p, sc, logs, n=3)
+    np.testing.assert_allclose(t, [0.0, 0.1, 0.2])
+    cam = camera_lib.make_camera(scen.build_plant(sc).mj_model)
+    np.testing.assert_allclose(observed[1], cam(jnp.asarray(logs["q"][0, 10])), atol=1e-6)
+    want = mvae.decode_image(model, jnp.asarray(logs["z"][0, 20]))
+    np.testing.assert_allclose(predicted[2], want, atol=1e-6)
+    assert observed.shape == (3, 128, 128) and predicted.shape == (3, S, S)
+    path = plots.image_strip_figure(t, observed, predicted, "test", tmp_path / "strip.png")
+    assert path.stat().st_size > 1000

@@ -213,6 +213,11 @@ def _g_v(p: Params, z):
     return mvae.decode_image(p.model, z)
 
 
+def predicted_image(params: Params, z: Array) -> Array:
+    """g_v(z): the image the belief predicts, (latent,) -> (S, S) in [0, 1]."""
+    return _g_v(params, z)
+
+
 def _coords(p: Params, belief):
     """Generalised joint coordinates [g_q(z), mu', mu''] (3, 7)."""
     return jnp.concatenate([_g_q(p, belief["z"])[None], belief["mu_hi"]], axis=0)
