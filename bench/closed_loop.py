@@ -72,7 +72,7 @@ def throughput(name: str, batch: int, n_steps: int) -> dict:
 def run(quick: bool = False, controllers=("aic", "maic-gp", "maic-vae"), batches=None) -> dict:
     gpu = jax.default_backend() != "cpu"
     if batches is None:
-        batches = [1, 8] if quick else ([1, 131072] if gpu else [1, 16, 128])
+        batches = [1, 8] if quick else ([1, 8192, 131072] if gpu else [1, 16, 128])
     n_steps = 200 if quick else 1000
     base = numpy_aic_baseline(2000 if quick else 10000)
     rows, errors = [], {}

@@ -43,6 +43,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as `python bench/gp.py` too
+from bench.common import time_calls  # noqa: E402
 from maic_jax import ik, kinematics, panda  # noqa: E402
 from maic_jax.controllers import aic, maic_gp  # noqa: E402
 from maic_jax.senses import gp as gp_lib  # noqa: E402
@@ -50,18 +52,6 @@ from maic_jax.types import Goal, Obs  # noqa: E402
 
 TARGET_US = 100.0
 DATA = Path(__file__).resolve().parents[1] / "data" / "gp" / "gp_data.npz"
-
-
-def _time(fn, carry, n: int, warm: int) -> dict:
-    for _ in range(warm):
-        carry = jax.block_until_ready(fn(carry))
-    ts = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        carry = jax.block_until_ready(fn(carry))
-        ts[i] = time.perf_counter() - t0
-    us = ts * 1e6
-    return {"median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99))}
 
 
 def _step_latency(step_mod, params, n: int, warm: int) -> dict:
@@ -73,8 +63,8 @@ def _step_latency(step_mod, params, n: int, warm: int) -> dict:
     step = jax.jit(step_mod.step)
     fixed = jax.jit(lambda s: step_mod.step(params, s, obs, goal))
     return {
-        "step": _time(lambda s: step(params, s, obs, goal)[0], s0, n, warm),
-        "step_fixed_params": _time(lambda s: fixed(s)[0], s0, n, warm),
+        "step": time_calls(lambda s: step(params, s, obs, goal)[0], s0, n, warm),
+        "step_fixed_params": time_calls(lambda s: fixed(s)[0], s0, n, warm),
     }
 
 
@@ -147,7 +137,7 @@ def run(quick: bool = False) -> dict:
         aic_params = aic.make_params("maic-code")
         out["baseline_aic_maic_code"] = _step_latency(aic, aic_params, n, warm)
         floor = jax.jit(lambda v: v + 1)
-        out["dispatch_floor"] = _time(floor, jnp.zeros(7), n, warm)
+        out["dispatch_floor"] = time_calls(floor, jnp.zeros(7), n, warm)
         if quick:
             ds = ds._replace(test=ds.test[:300])
             q_te, ee_te = ds.q[ds.test], ds.ee[ds.test]

@@ -17,8 +17,12 @@ fixed cost of calling any jitted function from Python here), ``dispatch_floor_pa
 ``dispatch_same_pytrees``: a trivial jitted body with the controller's own params, state,
 obs and goal pytrees in and out (the cost of passing its leaves, which grows with their
 number). ``step_fixed_params``: the step with params baked into the compiled function, as a
-fixed-gain real-time loop would run it. ``step_packed``: the same step through
-:mod:`maic_jax.realtime` (params baked, state and readings packed into one vector each).
+fixed-gain real-time loop would run it. ``in_scan_us_per_step``: the step's arithmetic
+alone, 1000 steps in one ``lax.scan`` divided by 1000 (the cost per tick inside a rollout;
+no Python call per step).
+``step_packed``: the same step through
+:mod:`maic_jax.realtime` (params baked, state and readings packed into one vector each);
+``step_packed_sync``: the same with synchronous CPU dispatch, in a child process (CPU only).
 The figures are wall-clock on a shared machine:
 compare them only within one run.
 
@@ -28,8 +32,11 @@ Target (issue 3): AIC and uAIC median <= 20 us.
 from __future__ import annotations
 
 import importlib
+import json
 import platform
-import time
+import subprocess
+import sys
+from pathlib import Path
 
 import maic_jax  # noqa: F401  (XLA CPU flag before jax initialises)
 from maic_jax import precision
@@ -38,29 +45,12 @@ precision.configure()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
 
+from bench.common import time_calls  # noqa: E402
 from maic_jax import controllers, kinematics, panda, realtime  # noqa: E402
 from maic_jax.types import Goal, Obs  # noqa: E402
 
 TARGET_US = {"aic": 20.0, "uaic": 20.0}
-
-
-def _time_calls(fn, carry, n: int, warm: int) -> dict:
-    for _ in range(warm):
-        carry = jax.block_until_ready(fn(carry))
-    ts = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        carry = jax.block_until_ready(fn(carry))
-        ts[i] = time.perf_counter() - t0
-    us = ts * 1e6
-    return {
-        "median_us": float(np.median(us)),
-        "p99_us": float(np.percentile(us, 99)),
-        "min_us": float(np.min(us)),
-        "n_calls": n,
-    }
 
 
 def _readings(senses: tuple[str, ...], q: jax.Array, image_size: int = 128):
@@ -90,32 +80,76 @@ def measure(name: str, n: int, warm: int) -> dict:
         state0 = ctrl.init(params, obs)
         step = jax.jit(ctrl.step)
         out = {"senses": list(ctrl.senses)}
-        out["step"] = _time_calls(lambda s: step(params, s[0], obs, goal), (state0, None), n, warm)
+        out["step"] = time_calls(lambda s: step(params, s[0], obs, goal), (state0, None), n, warm)
         # params baked into the compiled step (a fixed-gain loop): fewer arguments to pass
         fixed = jax.jit(lambda s, o, g: ctrl.step(params, s, o, g))
-        out["step_fixed_params"] = _time_calls(
+        out["step_fixed_params"] = time_calls(
             lambda s: fixed(s[0], obs, goal), (state0, None), n, warm
         )
         # packed for a real loop (maic_jax.realtime): one state vector, one readings vector
         rt = realtime.make_packed_step(ctrl, params, obs, goal)
         y = rt.pack(obs, goal)
-        out["step_packed"] = _time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm)
+        out["step_packed"] = time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm)
+
+        # the step's own cost with no call around it: 1000 steps inside one lax.scan
+        def steps(st):
+            return jax.lax.scan(lambda c, _: (ctrl.step(params, c, obs, goal)[0], None), st,
+                                None, length=1000)[0]  # fmt: skip
+
+        per_1000 = time_calls(jax.jit(steps), state0, max(n // 60, 20), 3)
+        out["in_scan_us_per_step"] = per_1000["median_us"] / 1000
         # baseline: the same pytrees in and out through a trivial jitted body
         trivial = jax.jit(lambda p, s, o, g: (jax.tree.map(lambda v: v * 1, s), o.q * 1))
-        out["dispatch_same_pytrees"] = _time_calls(
+        out["dispatch_same_pytrees"] = time_calls(
             lambda s: trivial(params, s[0], obs, goal), (state0, None), n, warm
         )
         mod = importlib.import_module(controllers.REGISTRY[name][0])
         if hasattr(mod, "slow_step"):
             slow = jax.jit(mod.slow_step)
             out["slow_every"] = int(getattr(mod, "SLOW_EVERY", 1))
-            out["slow_step"] = _time_calls(
+            out["slow_step"] = time_calls(
                 lambda s: slow(params, s, obs, goal), state0, max(n // 10, 20), warm
             )
     if name in TARGET_US:
         out["target_us"] = TARGET_US[name]
         out["meets_target"] = out["step"]["median_us"] <= TARGET_US[name]
     return out
+
+
+def packed_latency(name: str, n: int, warm: int) -> dict:
+    """``step_packed`` alone (what :func:`sync_packed` times in a child process)."""
+    ctrl = controllers.get(name)
+    with jax.default_device(_timing_device()):
+        params = ctrl.default_params()
+        dtype = precision.float_dtype()
+        q = jnp.asarray(panda.HOME, dtype)
+        ee, image = _readings(ctrl.senses, q)
+        gq = jnp.asarray(panda.GOALS[0], dtype)
+        g_ee, g_image = _readings(ctrl.senses, gq)
+        obs, goal = Obs(q=q, dq=jnp.zeros_like(q), ee=ee, image=image), Goal(gq, g_ee, g_image)
+        rt = realtime.make_packed_step(ctrl, params, obs, goal)
+        y = rt.pack(obs, goal)
+        return time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm)
+
+
+def sync_packed(names: list[str], n: int, warm: int) -> dict:
+    """``step_packed`` with synchronous CPU dispatch (``jax_cpu_enable_async_dispatch`` off:
+    the call runs on the calling thread instead of being handed to a worker, which a 1 kHz
+    loop wants; a process-wide switch, hence the child process)."""
+    code = (
+        "import json, sys, maic_jax, jax; "
+        "jax.config.update('jax_cpu_enable_async_dispatch', False); "
+        "from bench import step_latency as s; "
+        f"r = {{k: s.packed_latency(k, {n}, {warm}) for k in {names!r}}}; "
+        "print(json.dumps(r))"
+    )
+    root = Path(__file__).resolve().parent.parent
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=900
+    )
+    if res.returncode != 0:
+        return {k: {"error": res.stderr[-300:]} for k in names}
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def run(quick: bool = False) -> dict:
@@ -125,17 +159,21 @@ def run(quick: bool = False) -> dict:
     with jax.default_device(dev):
         x = jnp.zeros(7)
         floor = jax.jit(lambda v: v + 1)
-        baseline = _time_calls(floor, x, n, warm)
+        baseline = time_calls(floor, x, n, warm)
         # the packed convention's floor: two vectors in, two out, no arithmetic to speak of
         floor2 = jax.jit(lambda v, w: (v + 1, w[:7]))
         w = jnp.zeros(21)
-        baseline_packed = _time_calls(lambda v: floor2(v, w)[0], x, n, warm)
+        baseline_packed = time_calls(lambda v: floor2(v, w)[0], x, n, warm)
     results = {}
     for name in controllers.names():
         try:
             results[name] = measure(name, n, warm)
         except Exception as e:  # noqa: BLE001  (report, do not abort the other controllers)
             results[name] = {"error": f"{type(e).__name__}: {e}"}
+    if dev.platform == "cpu":
+        ok = [k for k, v in results.items() if "error" not in v]
+        for k, v in sync_packed(ok, n, warm).items():
+            results[k]["step_packed_sync"] = v
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
@@ -151,7 +189,4 @@ def run(quick: bool = False) -> dict:
 
 
 if __name__ == "__main__":
-    import json
-    import sys
-
     print(json.dumps(run(quick="--quick" in sys.argv), indent=2))

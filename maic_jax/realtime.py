@@ -16,6 +16,12 @@ as XLA folds the baked params as constants).
 ``bench/step_latency.py`` measures ``step_packed`` beside the pytree ``step``.
 
 Multi-rate controllers get ``slow_step(x, y) -> x'`` in the same layout.
+
+On CPU, a loop process should also switch jax's asynchronous dispatch off
+(``jax.config.update("jax_cpu_enable_async_dispatch", False)``, process-wide): with it on,
+a computation on arrays above a few thousand elements (the GP's (M, 7) basis, the MVAE's
+decoder) is handed to a worker thread per call, which costs tens of microseconds;
+``bench/step_latency.py`` reports ``step_packed_sync`` beside ``step_packed``.
 """
 
 from __future__ import annotations

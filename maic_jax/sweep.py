@@ -1107,3 +1107,15 @@ __all__ = [
     "summary",
     "trial_keys",
 ]
+
+
+def run_script(prog: str, main: Callable[[], int]) -> None:
+    """Entry point of a ``sweeps/`` script: bad input (``ValueError``) ends as one line
+    ``<prog>: error: ...`` on stderr and exit status 2, before or during the work."""
+    import sys
+
+    try:
+        sys.exit(main())
+    except ValueError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -18,7 +18,6 @@ Several hosts: ``--coordinator host:port --num-processes N --process-id i`` on e
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -277,8 +276,6 @@ def _plot(path: Path, table: dict, cols: list, space, name: str, method: str) ->
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except ValueError as e:
-        print(f"gain_search: error: {e}", file=sys.stderr)
-        sys.exit(2)
+    from maic_jax.sweep import run_script
+
+    run_script("gain_search", main)

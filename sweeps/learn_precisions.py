@@ -19,7 +19,6 @@ experiment (Table 1 metrics). Outputs in ``--out`` (default
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -200,8 +199,6 @@ def _plot(path: Path, agg: dict, scenarios: list, name: str) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except ValueError as e:
-        print(f"learn_precisions: error: {e}", file=sys.stderr)
-        sys.exit(2)
+    from maic_jax.sweep import run_script
+
+    run_script("learn_precisions", main)

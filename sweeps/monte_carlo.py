@@ -176,8 +176,6 @@ def _plot(out: Path, tables: dict, results: dict, tol: float) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except ValueError as e:
-        print(f"monte_carlo: error: {e}", file=sys.stderr)
-        sys.exit(2)
+    from maic_jax.sweep import run_script
+
+    run_script("monte_carlo", main)

@@ -1,0 +1,27 @@
+"""Helpers shared by the benchmarks."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+
+def time_calls(fn, carry, n: int, warm: int) -> dict:
+    """Latency of ``carry = fn(carry)`` (state fed back, as in a loop): ``warm`` untimed calls,
+    then ``n`` calls each ``block_until_ready`` and timed with ``time.perf_counter``; us."""
+    for _ in range(warm):
+        carry = jax.block_until_ready(fn(carry))
+    ts = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        carry = jax.block_until_ready(fn(carry))
+        ts[i] = time.perf_counter() - t0
+    us = ts * 1e6
+    return {
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "min_us": float(np.min(us)),
+        "n_calls": n,
+    }
