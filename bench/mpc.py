@@ -133,7 +133,11 @@ def run(quick: bool = False) -> dict:
     params = mpc.default_params()
     n = 20 if quick else 100
     gpu = jax.default_backend() != "cpu"
-    sizes = (1, 8) if quick else ((1, 8, 64, 1024, 8192) if gpu else (1, 8, 64))
+    # CPU stops at 16 arms: with jaxlib 0.10.2 on the 2-core machine a vmapped plan of 32 or
+    # more arms never returns from its first execution (CPU time stops, the main thread waits
+    # in block_until_ready; float32 and synchronous dispatch too). Not yet diagnosed;
+    # reproduce with `python bench/mpc.py --batch 32`.
+    sizes = (1, 8) if quick else ((1, 8, 64, 1024, 8192) if gpu else (1, 8, 16))
     single = _single(params, n, dtype)
     return {
         "platform": platform.platform(),
@@ -152,5 +156,11 @@ def run(quick: bool = False) -> dict:
 
 if __name__ == "__main__":
     import json
+    import sys
 
-    print(json.dumps(run(quick=True), indent=2))
+    if "--batch" in sys.argv:  # one batched plan of B arms (the CPU hang above), then exit
+        b = int(sys.argv[sys.argv.index("--batch") + 1])
+        print(f"one plan of {b} arms ...", flush=True)
+        print(json.dumps(_batched(mpc.default_params(), (b,), 1, precision.float_dtype())))
+    else:
+        print(json.dumps(run(quick=True), indent=2))

@@ -74,7 +74,7 @@ def run(quick: bool = False) -> dict:
         batch=tc.batch,
         epochs=epochs,
         n_params=int(meta["n_params"]),
-        wall_s=wall,
+        train_wall_s=wall,
         epoch_s=times,
         s_per_epoch=s_epoch,
         s_per_epoch_includes_compile=len(times) == 1,

@@ -77,7 +77,10 @@ def render(results_dir: Path, doc: Path) -> None:
             if isinstance(v, list) and v and isinstance(v[0], dict):
                 parts.append(f"\n**{k}**\n\n" + _table(v) + "\n")
                 if all("batch" in r and "arm_steps_per_s" in r for r in v):
-                    curves[f"{f.stem}:{k}"] = [(r["batch"], r["arm_steps_per_s"]) for r in v]
+                    for r in v:  # one curve per dtype / controller where rows mix them
+                        tag = ":".join(str(r[c]) for c in ("dtype", "controller") if c in r)
+                        name = f"{f.stem}:{k}" + (f":{tag}" if tag else "")
+                        curves.setdefault(name, []).append((r["batch"], r["arm_steps_per_s"]))
         scalars = [
             (k, v)
             for k, v in _flat({k: v for k, v in res.items() if not _is_row_dict(v)})

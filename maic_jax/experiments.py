@@ -49,8 +49,8 @@ def image_strip(controller, params, sc: scen.Scenario, logs: Mapping, n: int = 8
     q = jnp.asarray(np.asarray(logs["q"])[0, idx])
     z = jnp.asarray(np.asarray(logs["z"])[0, idx])
     camera = _camera_for(controller, scen.build_plant(sc))
-    observed = jax.vmap(camera)(q)
-    predicted = jax.vmap(lambda zz: maic_vae.predicted_image(params, zz))(z)
+    observed = jax.jit(jax.vmap(camera))(q)
+    predicted = jax.jit(jax.vmap(maic_vae.predicted_image, in_axes=(None, 0)))(params, z)
     return t[idx], np.asarray(observed), np.asarray(predicted)
 
 

@@ -55,13 +55,17 @@ def make_packed_step(controller: Controller, params: Any, obs: Obs, goal: Goal) 
     state0 = controller.init(params, obs)
     x0, unravel_state = ravel_pytree(state0)
     y0, unravel_readings = ravel_pytree((obs, goal))
+    layout = jax.tree.structure((obs, goal))
     if y0.dtype != x0.dtype:
         raise ValueError(f"readings dtype {y0.dtype} differs from the state's {x0.dtype}")
 
     def pack(o: Obs, g: Goal) -> Array:
         y, _ = ravel_pytree((o, g))
-        if y.shape != y0.shape:
-            raise ValueError(f"readings pack to {y.shape}, the layout fixed at build is {y0.shape}")
+        if jax.tree.structure((o, g)) != layout or y.shape != y0.shape:
+            raise ValueError(
+                f"readings {jax.tree.structure((o, g))} pack to {y.shape}; the layout fixed "
+                f"at build is {layout}, {y0.shape}"
+            )
         return y
 
     def step(x, y):

@@ -189,7 +189,7 @@ def test_image_strip_pairs_camera_frames_with_decoded_beliefs(model, tmp_path):
     sc = scen.get("vanilla")
     t, observed, predicted = experiments.image_strip(registry.get("maic-vae"), p, sc, logs, n=3)
     np.testing.assert_allclose(t, [0.0, 0.1, 0.2])
-    cam = camera_lib.make_camera(scen.build_plant(sc).mj_model)
+    cam = jax.jit(camera_lib.make_camera(scen.build_plant(sc).mj_model))
     np.testing.assert_allclose(observed[1], cam(jnp.asarray(logs["q"][0, 10])), atol=1e-6)
     want = mvae.decode_image(model, jnp.asarray(logs["z"][0, 20]))
     np.testing.assert_allclose(predicted[2], want, atol=1e-6)
