@@ -135,8 +135,8 @@ def run(quick: bool = False) -> dict:
     gpu = jax.default_backend() != "cpu"
     # CPU stops at 16 arms: with jaxlib 0.10.2 on the 2-core machine a vmapped plan of 32 or
     # more arms never returns from its first execution (CPU time stops, the main thread waits
-    # in block_until_ready; float32 and synchronous dispatch too). Not yet diagnosed;
-    # reproduce with `python bench/mpc.py --batch 32`.
+    # in block_until_ready; float32 and synchronous dispatch too; pinned to one core with
+    # `taskset -c 0` it runs: a thread-pool deadlock?). Reproduce: `python bench/mpc.py --batch 32`.
     sizes = (1, 8) if quick else ((1, 8, 64, 1024, 8192) if gpu else (1, 8, 16))
     single = _single(params, n, dtype)
     return {
