@@ -14,7 +14,6 @@ equal up to dispatch noise; the loader adds its shape and dtype checks.
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import tempfile
 import time
@@ -26,12 +25,7 @@ import maic_jax  # noqa: F401  (XLA flags before jax initialises)
 def _loader():
     from maic_jax import export
 
-    spec = importlib.util.spec_from_file_location(
-        "export_loader", Path(export.__file__).with_name("export_loader.py")
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return export.loader_module()
 
 
 def _stats(ts) -> dict:

@@ -460,6 +460,19 @@ def export(name: str, out: str | Path, params: PyTree | None = None, **kw: Any) 
     return save(export_controller(name, params, **kw), out)
 
 
+def loader_module():
+    """The one-file loader imported from its file under the name ``export_loader``, as the
+    copy written beside an artifact is imported (for tests and benchmarks in-process)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "export_loader", Path(__file__).with_name("export_loader.py")
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def standalone_sys_path() -> list[str]:
     """``sys.path`` entries holding jax and its dependencies (numpy, ml_dtypes, scipy,
     opt_einsum, flatbuffers), for a child process that must run the loader without

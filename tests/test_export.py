@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import importlib.util
 import json
 import os
 import shutil
@@ -36,12 +35,7 @@ HOME = np.array([0.31, -0.47, 0.38, -2.16, 0.14, 1.71, 1.28])
 
 
 def _loader():
-    spec = importlib.util.spec_from_file_location(
-        "export_loader", Path(export.__file__).with_name("export_loader.py")
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return export.loader_module()
 
 
 L = _loader()
