@@ -13,7 +13,6 @@ import argparse
 import importlib
 import json
 import pkgutil
-import platform
 import sys
 import time
 import traceback
@@ -60,6 +59,8 @@ def main(argv=None) -> int:
         if unknown:
             print(f"bench: error: unknown benchmark(s) {sorted(unknown)}", file=sys.stderr)
             return 2
+        from bench.common import run_meta
+
         plat = jax.default_backend()
         for name in names:
             print(f"[bench] {name} ...", file=sys.stderr, flush=True)
@@ -69,15 +70,11 @@ def main(argv=None) -> int:
             except Exception:  # a broken benchmark must not hide the others
                 traceback.print_exc()
                 res = {"error": traceback.format_exc(limit=3)}
-            res.setdefault("platform", plat)
-            res.setdefault("device_kind", jax.devices()[0].device_kind)
-            res["host"] = platform.node()
-            res["cpu_count"] = __import__("os").cpu_count()
-            res["x64"] = bool(jax.config.jax_enable_x64)
-            res["jax_version"] = jax.__version__
-            res["wall_s"] = time.perf_counter() - t0
-            res["date"] = time.strftime("%Y-%m-%d")
-            res["command"] = "python -m bench " + " ".join(argv or sys.argv[1:])
+            wall = time.perf_counter() - t0
+            meta = run_meta("python -m bench " + " ".join(argv or sys.argv[1:]))
+            for key in ("platform", "device_kind"):  # a module may name its own
+                res.setdefault(key, meta.pop(key))
+            res.update(meta, wall_s=wall)
             (out / f"{name}-{plat}.json").write_text(json.dumps(res, indent=2, default=float))
     from bench import render
 

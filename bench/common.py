@@ -2,10 +2,26 @@
 
 from __future__ import annotations
 
+import os
+import platform
 import time
 
 import jax
 import numpy as np
+
+
+def run_meta(command: str) -> dict:
+    """Where and how a result was measured: the fields every results JSON carries."""
+    return {
+        "platform": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "jax_version": jax.__version__,
+        "x64": bool(jax.config.jax_enable_x64),
+        "date": time.strftime("%Y-%m-%d"),
+        "command": command,
+    }
 
 
 def time_calls(fn, carry, n: int, warm: int) -> dict:

@@ -15,28 +15,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import maic_jax  # noqa: F401  (XLA flags before jax starts)
+from bench.common import run_meta
 from maic_jax import precision
-
-
-def _meta(command: str) -> dict:
-    import jax
-
-    return {
-        "platform": jax.default_backend(),
-        "device_kind": jax.devices()[0].device_kind,
-        "host": platform.node(),
-        "cpu_count": os.cpu_count(),
-        "jax_version": jax.__version__,
-        "x64": bool(jax.config.jax_enable_x64),
-        "date": time.strftime("%Y-%m-%d"),
-        "command": command,
-    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
 
     dtype = precision.float_dtype()
     cmd = "python -m bench.gpu_partial " + " ".join(argv if argv is not None else sys.argv[1:])
-    out = _meta(cmd)
+    out = run_meta(cmd)
     name = "step_latency" if args.part == "latency" else args.part
     path = Path(args.out) / f"{name}_partial-{jax.default_backend()}.json"
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -43,10 +43,13 @@ def run(quick: bool = False) -> dict:
         out["data"] = {"made_here": True, "make_s": time.perf_counter() - t0}
     n = int(data["images"].shape[0])
     gpu = jax.default_backend() != "cpu"
-    name = "full" if gpu and not quick else ("tiny" if quick else "cpu")
+    name = "full" if gpu and not quick else "cpu"
     cfg, tc = train_mvae.CONFIGS[name]
     if data["images"].shape[1] != cfg.image_size:
-        cfg = cfg._replace(image_size=int(data["images"].shape[1]))
+        raise ValueError(
+            f"{out['data']} has {data['images'].shape[1]}-pixel images, config {name!r} "
+            f"expects {cfg.image_size}"
+        )
     epochs = 1 if quick else 2
     tc = tc._replace(epochs=epochs)
     times: list[float] = []

@@ -64,19 +64,31 @@ def _timing_device() -> jax.Device:
     return jax.devices()[0]
 
 
+def _case(ctrl):
+    """(validated default params, readings at home, goal q_d1) for one controller."""
+    params = ctrl.default_params()
+    if ctrl.validate is not None:
+        params = ctrl.validate(params)
+    dtype = precision.float_dtype()
+    q = jnp.asarray(panda.HOME, dtype)
+    ee, image = _readings(ctrl.senses, q)
+    obs = Obs(q=q, dq=jnp.zeros_like(q), ee=ee, image=image)
+    gq = jnp.asarray(panda.GOALS[0], dtype)
+    g_ee, g_image = _readings(ctrl.senses, gq)
+    return params, obs, Goal(q=gq, ee=g_ee, image=g_image)
+
+
+def _time_packed(ctrl, params, obs: Obs, goal: Goal, n: int, warm: int) -> dict:
+    """Packed for a real loop (maic_jax.realtime): one state vector, one readings vector."""
+    rt = realtime.make_packed_step(ctrl, params, obs, goal)
+    y = rt.pack(obs, goal)
+    return time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm)
+
+
 def measure(name: str, n: int, warm: int) -> dict:
     ctrl = controllers.get(name)
     with jax.default_device(_timing_device()):
-        params = ctrl.default_params()
-        if ctrl.validate is not None:
-            params = ctrl.validate(params)
-        dtype = precision.float_dtype()
-        q = jnp.asarray(panda.HOME, dtype)
-        ee, image = _readings(ctrl.senses, q)
-        obs = Obs(q=q, dq=jnp.zeros_like(q), ee=ee, image=image)
-        gq = jnp.asarray(panda.GOALS[0], dtype)
-        g_ee, g_image = _readings(ctrl.senses, gq)
-        goal = Goal(q=gq, ee=g_ee, image=g_image)
+        params, obs, goal = _case(ctrl)
         state0 = ctrl.init(params, obs)
         step = jax.jit(ctrl.step)
         out = {"senses": list(ctrl.senses)}
@@ -86,10 +98,7 @@ def measure(name: str, n: int, warm: int) -> dict:
         out["step_fixed_params"] = time_calls(
             lambda s: fixed(s[0], obs, goal), (state0, None), n, warm
         )
-        # packed for a real loop (maic_jax.realtime): one state vector, one readings vector
-        rt = realtime.make_packed_step(ctrl, params, obs, goal)
-        y = rt.pack(obs, goal)
-        out["step_packed"] = time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm)
+        out["step_packed"] = _time_packed(ctrl, params, obs, goal, n, warm)
 
         # the step's own cost with no call around it: 1000 steps inside one lax.scan
         def steps(st):
@@ -120,16 +129,7 @@ def packed_latency(name: str, n: int, warm: int) -> dict:
     """``step_packed`` alone (what :func:`sync_packed` times in a child process)."""
     ctrl = controllers.get(name)
     with jax.default_device(_timing_device()):
-        params = ctrl.default_params()
-        dtype = precision.float_dtype()
-        q = jnp.asarray(panda.HOME, dtype)
-        ee, image = _readings(ctrl.senses, q)
-        gq = jnp.asarray(panda.GOALS[0], dtype)
-        g_ee, g_image = _readings(ctrl.senses, gq)
-        obs, goal = Obs(q=q, dq=jnp.zeros_like(q), ee=ee, image=image), Goal(gq, g_ee, g_image)
-        rt = realtime.make_packed_step(ctrl, params, obs, goal)
-        y = rt.pack(obs, goal)
-        return time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm)
+        return _time_packed(ctrl, *_case(ctrl), n, warm)
 
 
 def sync_packed(names: list[str], n: int, warm: int) -> dict:

@@ -8,6 +8,7 @@ C controllers therefore costs 2 C compilations, not 5 C.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
@@ -39,19 +40,25 @@ def _camera_for(controller, plant):
     return camera_lib.make_camera(plant.mj_model)
 
 
-def image_strip(controller, params, sc: scen.Scenario, logs: Mapping, n: int = 8):
+def image_strip(camera_batch: Callable, params, logs: Mapping, n: int = 8):
     """(t, observed, predicted) at ``n`` log ticks of arm 0: the camera image of the true
-    pose and the belief's decoded image g_v(z) (the controller logs its latent ``z``)."""
-    from maic_jax.controllers import maic_vae
-
+    pose (``camera_batch``: (n, 7) -> (n, S, S)) and the belief's decoded image g_v(z) (the
+    controller logs its latent ``z``)."""
     t = np.asarray(logs["t"])[0]
     idx = np.linspace(0, t.size - 1, n).round().astype(int)
     q = jnp.asarray(np.asarray(logs["q"])[0, idx])
     z = jnp.asarray(np.asarray(logs["z"])[0, idx])
-    camera = _camera_for(controller, scen.build_plant(sc))
-    observed = jax.jit(jax.vmap(camera))(q)
-    predicted = jax.jit(jax.vmap(maic_vae.predicted_image, in_axes=(None, 0)))(params, z)
+    observed = camera_batch(q)
+    predicted = _decode_batch()(params, z)
     return t[idx], np.asarray(observed), np.asarray(predicted)
+
+
+@functools.cache
+def _decode_batch():
+    """g_v over a batch of latents, jitted once for the process."""
+    from maic_jax.controllers import maic_vae
+
+    return jax.jit(jax.vmap(maic_vae.predicted_image, in_axes=(None, 0)))
 
 
 def _group(scs: Sequence[scen.Scenario]) -> list[list[scen.Scenario]]:
@@ -74,7 +81,8 @@ def run_group(
 ):
     """One compiled batched rollout for scenarios of one plant structure.
 
-    Returns {scenario name: (per-arm metrics, logs or None)}.
+    Returns {scenario name: (per-arm metrics, logs or None, image strip or None)}; the strip
+    (:func:`image_strip`) for controllers that see images and log their latent.
     """
     plant = scen.build_plant(scs[0])
     dtype = plant.model.opt.timestep.dtype
@@ -97,12 +105,16 @@ def run_group(
     runner = rollout.make_runner(plant, controller, tm, camera=camera, log=log)
     res = runner(params, dist, key, plant.model, goals, jnp.asarray(scs[0].start, dtype))
     res = jax.device_get(res._replace(final=None))
+    strips = camera is not None and log and "z" in res.logs
+    camera_batch = jax.jit(jax.vmap(camera)) if strips else None  # compiled once per group
     out = {}
     for i, sc in enumerate(scs):
         sl = slice(i * n_arms, (i + 1) * n_arms)
         pick = lambda tree, sl=sl: jax.tree.map(lambda x: np.asarray(x)[sl], tree)  # noqa: E731
         per_arm = metrics.arm_metrics(pick(res.acc), pick(res.flags))
-        out[sc.name] = (per_arm, pick(res.logs) if log else None)
+        logs = pick(res.logs) if log else None
+        strip = image_strip(camera_batch, params, logs) if strips else None
+        out[sc.name] = (per_arm, logs, strip)
     return out
 
 
@@ -143,12 +155,12 @@ def run_table(
                 progress(f"{ctrl.name}: {', '.join(s.name for s in group)}")
             out = run_group(ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s)
             for sc in group:
-                per_arm, logs = out[sc.name]
+                per_arm, logs, strip = out[sc.name]
                 results[ctrl.name][sc.name] = metrics.aggregate(per_arm)
                 rows += metrics.per_arm_rows(ctrl.name, sc.name, per_arm)
                 curves[sc.name][ctrl.name] = plots.mean_abs_goal_error(logs, sc.goals_array)
-                if "image" in ctrl.senses and "z" in logs:
-                    strips[sc.name][ctrl.name] = image_strip(ctrl, p, sc, logs)
+                if strip is not None:
+                    strips[sc.name][ctrl.name] = strip
         seconds[ctrl.name] = time.perf_counter() - t0
     # keep the scenario order asked for
     results = {c: {s.name: results[c][s.name] for s in scs} for c in results}

@@ -173,7 +173,6 @@ def test_bad_params_and_images_are_refused(model):
 
 def test_image_strip_pairs_camera_frames_with_decoded_beliefs(model, tmp_path):
     """The table's strip: camera image of the logged true pose above g_v of the logged z."""
-    from maic_jax import controllers as registry
     from maic_jax import experiments, plots
     from maic_jax import scenarios as scen
     from maic_jax.senses import camera as camera_lib
@@ -186,10 +185,9 @@ def test_image_strip_pairs_camera_frames_with_decoded_beliefs(model, tmp_path):
         "q": (panda.HOME + 0.2 * rng.normal(size=(n_logs, 7)))[None],
         "z": rng.normal(size=(1, n_logs, model.cfg.latent)),
     }
-    sc = scen.get("vanilla")
-    t, observed, predicted = experiments.image_strip(registry.get("maic-vae"), p, sc, logs, n=3)
+    cam = jax.jit(camera_lib.make_camera(scen.build_plant(scen.get("vanilla")).mj_model))
+    t, observed, predicted = experiments.image_strip(jax.jit(jax.vmap(cam)), p, logs, n=3)
     np.testing.assert_allclose(t, [0.0, 0.1, 0.2])
-    cam = jax.jit(camera_lib.make_camera(scen.build_plant(sc).mj_model))
     np.testing.assert_allclose(observed[1], cam(jnp.asarray(logs["q"][0, 10])), atol=1e-6)
     want = mvae.decode_image(model, jnp.asarray(logs["z"][0, 20]))
     np.testing.assert_allclose(predicted[2], want, atol=1e-6)
