@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from bench.common import save_partial
 from maic_jax import controllers as registry
 from maic_jax import experiments, panda, rollout
 from maic_jax import scenarios as scen
@@ -45,7 +46,8 @@ def numpy_aic_baseline(n_steps: int) -> float:
     return n_steps / (time.perf_counter() - t)
 
 
-def throughput(name: str, batch: int, n_steps: int) -> dict:
+def prepare(name: str, batch: int, n_steps: int):
+    """The lowered batched rollout of ``name`` at ``batch`` arms and its arguments."""
     ctrl = registry.get(name)
     sc = scen.get("vanilla")
     plant = scen.build_plant(sc)
@@ -58,25 +60,64 @@ def throughput(name: str, batch: int, n_steps: int) -> dict:
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
     runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False)
     args = (params, dists, keys, plant.model, goals, jnp.asarray(sc.start, dtype))
+    return runner.lower(*args), args, tm.n_steps
+
+
+def measure(name: str, batch: int, compiled, args, n_steps: int, compile_s: float) -> dict:
+    """First call (warm-up) then one timed call of a compiled rollout."""
     t0 = time.perf_counter()
-    jax.block_until_ready(runner(*args).acc)
-    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args).acc)
+    first_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = jax.block_until_ready(runner(*args).acc)
+    res = jax.block_until_ready(compiled(*args).acc)
     dt = time.perf_counter() - t0
     ok = bool(np.all(np.isfinite(np.asarray(res["goal"]["sq"]))))
-    return {"controller": name, "batch": batch, "arm_steps_per_s": batch * tm.n_steps / dt,
-            "first_call_s": compile_s, "finite": ok}  # fmt: skip
+    return {"controller": name, "batch": batch, "arm_steps_per_s": batch * n_steps / dt,
+            "compile_s": compile_s, "first_run_s": first_s, "finite": ok}  # fmt: skip
 
 
-def run(quick: bool = False, controllers=("aic", "maic-gp", "maic-vae"), batches=None) -> dict:
+def _compile_all(lowered: dict, parallel: bool) -> dict:
+    """{case: (compiled or exception, seconds)}. On a GPU host the XLA compiles (CPU work,
+    tens of seconds each for an MJX rollout) run in threads, several at once: compile time
+    is most of a time-boxed device call, and the host has many idle cores. Tracing stays in
+    the main thread (``lower``), only ``compile`` is threaded."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(low):
+        t0 = time.perf_counter()
+        try:
+            return low.compile(), time.perf_counter() - t0
+        except Exception as e:  # noqa: BLE001  (reported per case)
+            return e, time.perf_counter() - t0
+
+    if not parallel:
+        return {k: one(v) for k, v in lowered.items()}
+    import os
+
+    workers = max(1, min(len(lowered), (os.cpu_count() or 2) // 2))
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        futs = {k: ex.submit(one, v) for k, v in lowered.items()}
+        return {k: f.result() for k, f in futs.items()}
+
+
+def run(quick: bool = False, controllers=None, batches=None) -> dict:
+    """``controllers`` / ``batches`` default to ``$BENCH_CONTROLLERS`` / ``$BENCH_BATCHES``
+    (comma lists, for time-boxed device calls) or AIC, MAIC-GP, MAIC-VAE at the sizes below."""
+    import os
+
     gpu = jax.default_backend() != "cpu"
+    env_c, env_b = os.environ.get("BENCH_CONTROLLERS"), os.environ.get("BENCH_BATCHES")
+    if controllers is None:
+        controllers = env_c.split(",") if env_c else ("aic", "maic-gp", "maic-vae")
+    if batches is None and env_b:
+        batches = [int(b) for b in env_b.split(",")]
     if batches is None:
         batches = [1, 8] if quick else ([1, 8192, 131072] if gpu else [1, 16, 128])
     n_steps = 200 if quick else 1000
     base = numpy_aic_baseline(2000 if quick else 10000)
     rows, errors = [], {}
     present = registry.names()
+    cases = []
     for name in controllers:
         if name not in present:
             continue
@@ -84,12 +125,33 @@ def run(quick: bool = False, controllers=("aic", "maic-gp", "maic-vae"), batches
             # images cost far more than the plant: cap the image batch on CPU
             if name == "maic-vae" and b > (1024 if gpu else 16):
                 continue
-            try:
-                r = throughput(name, b, n_steps)
-            except Exception as e:  # out of memory at the top batch sizes, a missing model
-                errors[f"{name}@{b}"] = f"{type(e).__name__}: {str(e)[:200]}"
-                break
-            r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / base
-            rows.append(r)
+            cases.append((name, b))
+    lowered, args = {}, {}
+    for case in cases:
+        try:
+            lowered[case], args[case], n = prepare(*case, n_steps)
+        except Exception as e:  # a missing model
+            errors[f"{case[0]}@{case[1]}"] = f"{type(e).__name__}: {str(e)[:200]}"
+    # CPU: compile one at a time, just before use (the 2 cores are the measurement)
+    compiled = _compile_all(lowered, parallel=gpu) if gpu else {}
+    failed = set()
+    for case in lowered:
+        name, b = case
+        if name in failed:  # out of memory at a smaller size: larger ones fail too
+            continue
+        comp, c_s = compiled[case] if gpu else _compile_all({case: lowered[case]}, False)[case]
+        try:
+            if isinstance(comp, Exception):
+                raise comp
+            r = measure(name, b, comp, args.pop(case), n, c_s)
+        except Exception as e:  # out of memory at the top batch sizes
+            errors[f"{name}@{b}"] = f"{type(e).__name__}: {str(e)[:200]}"
+            failed.add(name)
+            continue
+        r["compile_parallel"] = gpu
+        r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / base
+        rows.append(r)
+        save_partial("closed_loop", {"throughput": rows, "errors": errors,
+                     "baseline_c_mujoco_numpy_aic_steps_per_s": base})  # fmt: skip
     return {"throughput": rows, "baseline_c_mujoco_numpy_aic_steps_per_s": base,
             "errors": errors, "n_steps": n_steps}  # fmt: skip

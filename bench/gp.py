@@ -71,8 +71,12 @@ def _step_latency(step_mod, params, n: int, warm: int) -> dict:
 def _sync_latencies(paths: list[str], n: int, warm: int) -> dict:
     """The same latencies in a fresh process with ``jax_cpu_enable_async_dispatch = False``
     (read when the CPU backend starts, so it cannot be switched in this one)."""
-    cmd = [sys.executable, __file__, "--sync-child", str(n), str(warm), *paths]
-    res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    # as a module from the repo root, so it imports this checkout whether or not it is installed
+    cmd = [sys.executable, "-m", "bench.gp", "--sync-child", str(n), str(warm), *paths]
+    root = Path(__file__).resolve().parent.parent
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=root)
+    if res.returncode != 0:
+        raise RuntimeError(f"sync-dispatch child failed: {res.stderr[-500:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 

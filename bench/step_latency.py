@@ -46,7 +46,7 @@ precision.configure()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from bench.common import time_calls  # noqa: E402
+from bench.common import save_partial, time_calls  # noqa: E402
 from maic_jax import controllers, kinematics, panda, realtime  # noqa: E402
 from maic_jax.types import Goal, Obs  # noqa: E402
 
@@ -170,6 +170,7 @@ def run(quick: bool = False) -> dict:
             results[name] = measure(name, n, warm)
         except Exception as e:  # noqa: BLE001  (report, do not abort the other controllers)
             results[name] = {"error": f"{type(e).__name__}: {e}"}
+        save_partial("step_latency", {"dispatch_floor": baseline, "controllers": results})
     if dev.platform == "cpu":
         ok = [k for k, v in results.items() if "error" not in v]
         for k, v in sync_packed(ok, n, warm).items():

@@ -43,6 +43,7 @@ def run(
     import jax
     import numpy as np
 
+    from bench.common import save_partial
     from maic_jax import precision, sweep
     from maic_jax import search_space as ss
 
@@ -67,6 +68,8 @@ def run(
             best = min(best, time.perf_counter() - t0)
         rows.append(
             {
+                "controller": controller,
+                "n_steps": pb.timing.n_steps,
                 "batch": b,
                 "seconds": best,
                 "trials_per_s": b / best,
@@ -74,6 +77,7 @@ def run(
                 "first_call_s": compile_s,
             }
         )
+        save_partial("sweeps", {"rows": rows})
     base = rows[0]["trials_per_s"]
     for r in rows:
         r["speedup_vs_batch1"] = r["trials_per_s"] / base

@@ -164,6 +164,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{cfg.image_size}x{cfg.image_size}"
         )
     t0 = time.perf_counter()
+    epoch_ends: list[float] = []  # wall time (s since start) of each epoch this run finished
+
+    def log(msg: str) -> None:
+        if msg.startswith("epoch"):
+            epoch_ends.append(round(time.perf_counter() - t0, 2))
+            msg += f" ({epoch_ends[-1]:.1f} s)"
+        print(msg, flush=True)
+
     model, history = mvae.fit(
         data["images"],
         data["q"],
@@ -172,10 +180,13 @@ def main(argv: list[str] | None = None) -> int:
         tc,
         args.out,
         progress=not args.no_progress,
+        log=log,
     )
     wall = time.perf_counter() - t0
     meta = mvae.read_meta(args.out)
     meta["train_wall_s"] = round(wall, 1)
+    # the first epoch includes compilation; resumed runs count from their own start
+    meta["epoch_end_s_this_run"] = epoch_ends
     meta["device"] = jax.devices()[0].device_kind
     meta["dataset"] = {"path": args.data, **data["meta"]}
     (Path(args.out) / mvae.META_FILE).write_text(json.dumps(meta, indent=1))
