@@ -127,3 +127,30 @@ def test_bad_training_inputs(tiny_data, tmp_path):
         )
     with pytest.raises(ValueError, match="must equal image_size"):
         mvae.Config(image_size=128, dec_s0=4).check()
+
+
+@pytest.mark.parametrize("n,ci,co", [(8, 16, 8), (5, 3, 2)])
+def test_upsample_conv_equals_flax_conv_transpose(n, ci, co):
+    """The decoder's sub-pixel up-convolution is flax's ConvTranspose (4x4, stride 2, SAME)
+    with the same parameters: same values, and the same parameter names and initial values
+    (checkpoints trained with either load in the other)."""
+    import flax.linen as nn
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, n, n, ci), jnp.float32)
+    ref = nn.ConvTranspose(co, (4, 4), strides=(2, 2), padding="SAME")
+    v = ref.init(jax.random.PRNGKey(1), x)
+    assert jax.tree.all(
+        jax.tree.map(jnp.array_equal, v, mvae.UpConv(co).init(jax.random.PRNGKey(1), x))
+    )
+    k = jax.random.normal(jax.random.PRNGKey(2), (4, 4, ci, co), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(3), (co,), jnp.float32)
+    want = ref.apply({"params": {"kernel": k, "bias": b}}, x)
+    got = mvae.upsample_conv(x, k, b)
+    assert got.shape == want.shape == (2, 2 * n, 2 * n, co)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    # an off-by-one tap or phase would fail on any output pixel: check the gradient too
+    gx = jax.grad(lambda x: (mvae.upsample_conv(x, k, b) * want).sum())(x)
+    gx_ref = jax.grad(lambda x: (ref.apply({"params": {"kernel": k, "bias": b}}, x) * want).sum())(
+        x
+    )
+    np.testing.assert_allclose(gx, gx_ref, rtol=1e-4, atol=1e-4)

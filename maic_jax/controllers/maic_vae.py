@@ -48,6 +48,7 @@ torque and counts it in ``State.n_bad``; the torque is always finite and within 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -239,12 +240,17 @@ def joint_priors(p: Params) -> tuple[fe.Prior, ...]:
     )
 
 
-def image_terms(p: Params):
-    """The image modality (eq:g_i_vae, no action: dx/da unknown) and the goal-image prior."""
+def image_terms(p: Params, predict: Callable[[dict], Array] | None = None):
+    """The image modality (eq:g_i_vae, no action: dx/da unknown) and the goal-image prior.
+
+    ``predict(belief)`` is the predicted image, g_v(z) by default; :func:`visual_drive`
+    passes a belief that carries the decoded image instead, so that both terms share one
+    decoder pass."""
+    predict = predict or (lambda b: _g_v(p, b["z"]))
     mask = p.model.stats.mask
     w = 1.0 + mask.astype(jnp.promote_types(mask.dtype, jnp.asarray(p.var_v).dtype))
-    img = fe.Modality("image", lambda b: _g_v(p, b["z"]), p.var_v / w, p.k_v, 1.0, None)
-    goal = fe.Prior("goal_image", lambda b, g: g.image - _g_v(p, b["z"]), p.var_vd / w, p.k_v)
+    img = fe.Modality("image", predict, p.var_v / w, p.k_v, 1.0, None)
+    goal = fe.Prior("goal_image", lambda b, g: g.image - predict(b), p.var_vd / w, p.k_v)
     return img, goal
 
 
@@ -289,11 +295,19 @@ def init(params: Params, obs: Obs) -> State:
 
 
 def visual_drive(params: Params, state: State, obs: Obs, goal: Goal) -> Array:
-    """-gamma grad_z (k_v F_image + k_v F_goal_image) at the current z (autodiff, VJP of g_v)."""
-    img, goal_prior = image_terms(params)
+    """-gamma grad_z (k_v F_image + k_v F_goal_image) at the current z (autodiff, VJP of g_v).
+
+    By the chain rule in two stages, ``-grad_z F = J_gv(z)^T (-grad_g F)`` with g = g_v(z):
+    F's gradient with respect to the predicted image (both image terms, autodiff), pulled
+    back through one VJP of the decoder. Differentiating F(z) in one go would decode twice
+    (once per term) and run two decoder VJPs: twice the camera-rate cost.
+    """
+    g, pullback = jax.vjp(lambda z: _g_v(params, z), state.z)
+    img, goal_prior = image_terms(params, predict=lambda b: b["g"])
     priors = (goal_prior,) if goal.image is not None else ()
-    flow = fe.belief_flow(_belief(state), {"image": obs.image}, goal, (img,), priors, shift=None)
-    return params.latent_gain * flow["z"]
+    flow = fe.belief_flow({"g": g}, {"image": obs.image}, goal, (img,), priors, shift=None)
+    (flow_z,) = pullback(flow["g"])
+    return params.latent_gain * flow_z
 
 
 def _check_image(params: Params, image) -> None:

@@ -114,8 +114,63 @@ class JointEncoder(nn.Module):
         return nn.Dense(self.cfg.hidden)(h)
 
 
+#: Per output phase ``a`` of a 4-tap, stride-2 transposed conv: (kernel taps, input padding).
+#: Per axis, ``y[2i] = K[0] x[i-1] + K[2] x[i]`` and ``y[2i+1] = K[1] x[i] + K[3] x[i+1]``.
+_PHASES = (((0, 2), (1, 0)), ((1, 3), (0, 1)))
+
+
+def upsample_conv(
+    x: Float[Array, "B n n Ci"], kernel: Float[Array, "4 4 Ci Co"], bias: Float[Array, " Co"]
+) -> Float[Array, "B 2n 2n Co"]:
+    """``flax.linen.ConvTranspose(Co, (4, 4), strides=(2, 2), padding="SAME")`` computed as
+    four stride-1 2x2 convolutions at the input resolution, one per output phase (a, b),
+    interleaved (the sub-pixel form).
+
+    The transposed conv is a conv over the input dilated by 2 (``lhs_dilation``): per output
+    axis, ``y[2i + a]`` sums two kernel taps against two neighbouring inputs (``_PHASES``).
+    Computed per phase as a plain 2x2 convolution, the same sums (equal to the flax layer:
+    ``tests/test_mvae.py``) skip the products with the dilation's zeros (a quarter of the
+    multiply-adds) and run on XLA:CPU's convolution fast path, which a dilated input does
+    not: with this and one decoder pass per update, the MAIC-VAE visual update on the 2-core
+    CPU went from 20 to 8 ms (``docs/performance.md``). A single 3x3 convolution with 4 Co
+    outputs (one op instead of four) measured 16 ms in the same update; not kept.
+    """
+    rows = []
+    for ta, pa in _PHASES:
+        cols = []
+        for tb, pb in _PHASES:
+            k = kernel[jnp.array(ta)][:, jnp.array(tb)]
+            cols.append(
+                jax.lax.conv_general_dilated(
+                    x, k, (1, 1), (pa, pb), dimension_numbers=("NHWC", "HWIO", "NHWC")
+                )
+            )
+        rows.append(jnp.stack(cols, axis=3))  # (B, i, j, b, Co)
+    y = jnp.stack(rows, axis=2)  # (B, i, a, j, b, Co)
+    b, n = x.shape[0], x.shape[1]
+    return y.reshape(b, 2 * n, 2 * n, kernel.shape[-1]) + bias
+
+
+class UpConv(nn.Module):
+    """A 4x4, stride-2, "SAME" transposed conv with the parameters of ``nn.ConvTranspose``
+    (same names, shapes and initialisers, so checkpoints of either load in both), computed
+    by :func:`upsample_conv`."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "B n n Ci"]) -> Float[Array, "B 2n 2n Co"]:
+        shape = (4, 4, x.shape[-1], self.features)
+        # flax's default param dtype (float32 also under x64), as nn.ConvTranspose
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), shape, jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        return upsample_conv(x, kernel.astype(x.dtype), bias.astype(x.dtype))
+
+
 class ImageDecoder(nn.Module):
-    """g_v(z): Dense -> (s0, s0, C0) -> [ConvTranspose 4x4 s2, relu]* -> Conv 3x3 -> sigmoid."""
+    """g_v(z): Dense -> (s0, s0, C0) -> [ConvTranspose 4x4 s2, relu]* -> Conv 3x3 -> sigmoid.
+
+    The transposed convs are :class:`UpConv` (named as flax names ``nn.ConvTranspose``)."""
 
     cfg: Config
 
@@ -126,8 +181,8 @@ class ImageDecoder(nn.Module):
         c = self.cfg
         h = nn.relu(nn.Dense(c.dec_s0 * c.dec_s0 * c.dec_channels[0])(z))
         h = h.reshape(z.shape[0], c.dec_s0, c.dec_s0, c.dec_channels[0])
-        for ch in c.dec_channels:
-            h = nn.relu(nn.ConvTranspose(ch, (4, 4), strides=(2, 2), padding="SAME")(h))
+        for i, ch in enumerate(c.dec_channels):
+            h = nn.relu(UpConv(ch, name=f"ConvTranspose_{i}")(h))
         h = nn.Conv(1, (3, 3), padding="SAME")(h)
         return nn.sigmoid(h[..., 0] + offset)
 
