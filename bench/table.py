@@ -1,6 +1,9 @@
 """Wall time of the paper table: every available controller x 5 experiments x 80 s.
 
 ``quick`` runs the ``--quick`` protocol (goals held 5 s) instead of the full 80 s one.
+Rollouts compile two at a time in background threads, overlapping the runs
+(:func:`maic_jax.experiments.run_table`); ``per_controller_s`` is each controller's own
+tracing + compile + run time, so these add up to more than ``table_wall_s``.
 """
 
 from __future__ import annotations
@@ -23,4 +26,5 @@ def run(quick: bool = False) -> dict:
         "protocol_s": 20.0 if quick else 80.0,
         "table_wall_s": wall,
         "per_controller_s": table.seconds,
+        "compile_workers": 2,
     }

@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import jax
@@ -26,7 +27,7 @@ class TableResult(NamedTuple):
     results: dict[str, dict[str, dict[str, float]]]  # controller -> scenario -> aggregate
     rows: list[dict[str, Any]]  # per-arm rows (CSV)
     curves: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]  # scenario -> controller
-    seconds: dict[str, float]  # controller -> wall time
+    seconds: dict[str, float]  # controller -> its tracing + compile + run time
     # scenario -> controller -> (t (n,), observed (n, S, S), predicted (n, S, S)): arm 0 of
     # each image controller, for the paper's strip of predicted images along a trajectory
     strips: dict[str, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]] | None = None
@@ -69,7 +70,20 @@ def _group(scs: Sequence[scen.Scenario]) -> list[list[scen.Scenario]]:
     return list(groups.values())
 
 
-def run_group(
+class PreparedGroup(NamedTuple):
+    """A group's batched rollout, traced and lowered, with its arguments (not yet compiled)."""
+
+    controller: Any
+    params: Any
+    scenarios: tuple
+    n_arms: int
+    lowered: Any  # jax.stages.Lowered
+    args: tuple
+    camera: Callable | None
+    log: bool
+
+
+def prepare_group(
     controller,
     params,
     scs: Sequence[scen.Scenario],
@@ -78,12 +92,9 @@ def run_group(
     seed: int,
     duration_s: float | None,
     log: bool = True,
-):
-    """One compiled batched rollout for scenarios of one plant structure.
-
-    Returns {scenario name: (per-arm metrics, logs or None, image strip or None)}; the strip
-    (:func:`image_strip`) for controllers that see images and log their latent.
-    """
+) -> PreparedGroup:
+    """Build the plant, per-arm disturbances and keys of scenarios of one plant structure,
+    and lower their one batched rollout (tracing only; :func:`finish_group` compiles)."""
     plant = scen.build_plant(scs[0])
     dtype = plant.model.opt.timestep.dtype
     camera = _camera_for(controller, plant)
@@ -103,19 +114,39 @@ def run_group(
     key = jnp.concatenate(keys)
     goals = rollout.make_goals(scs[0], controller.senses, dtype, camera)
     runner = rollout.make_runner(plant, controller, tm, camera=camera, log=log)
-    res = runner(params, dist, key, plant.model, goals, jnp.asarray(scs[0].start, dtype))
+    args = (params, dist, key, plant.model, goals, jnp.asarray(scs[0].start, dtype))
+    return PreparedGroup(
+        controller, params, tuple(scs), n_arms, runner.lower(*args), args, camera, log
+    )
+
+
+def finish_group(prep: PreparedGroup, compiled=None) -> dict:
+    """Run a prepared group (``compiled``: its compiled rollout, else compiled here).
+
+    Returns {scenario name: (per-arm metrics, logs or None, image strip or None)}; the strip
+    (:func:`image_strip`) for controllers that see images and log their latent.
+    """
+    compiled = prep.lowered.compile() if compiled is None else compiled
+    res = compiled(*prep.args)
     res = jax.device_get(res._replace(final=None))
-    strips = camera is not None and log and "z" in res.logs
-    camera_batch = jax.jit(jax.vmap(camera)) if strips else None  # compiled once per group
+    strips = prep.camera is not None and prep.log and "z" in res.logs
+    camera_batch = jax.jit(jax.vmap(prep.camera)) if strips else None  # compiled once per group
     out = {}
-    for i, sc in enumerate(scs):
+    n_arms = prep.n_arms
+    for i, sc in enumerate(prep.scenarios):
         sl = slice(i * n_arms, (i + 1) * n_arms)
         pick = lambda tree, sl=sl: jax.tree.map(lambda x: np.asarray(x)[sl], tree)  # noqa: E731
         per_arm = metrics.arm_metrics(pick(res.acc), pick(res.flags))
-        logs = pick(res.logs) if log else None
-        strip = image_strip(camera_batch, params, logs) if strips else None
+        logs = pick(res.logs) if prep.log else None
+        strip = image_strip(camera_batch, prep.params, logs) if strips else None
         out[sc.name] = (per_arm, logs, strip)
     return out
+
+
+def run_group(controller, params, scs: Sequence[scen.Scenario], **kw) -> dict:
+    """One compiled batched rollout for scenarios of one plant structure (keywords of
+    :func:`prepare_group`); returns what :func:`finish_group` returns."""
+    return finish_group(prepare_group(controller, params, scs, **kw))
 
 
 def run_table(
@@ -129,10 +160,14 @@ def run_table(
     params: Mapping[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
     overrides: Mapping[str, Any] | None = None,
+    compile_workers: int = 2,
 ) -> TableResult:
     """Every controller on every scenario (metrics aggregated over ``n_arms`` seeded arms).
 
     ``overrides``: Scenario fields replaced in every scenario (e.g. a single held goal).
+    ``compile_workers``: rollouts compiled at once in background threads (1: one at a time,
+    still ahead of the runs). ``seconds`` per controller sums its tracing, compiles and runs,
+    so with overlapping compiles the values add up to more than the table's wall time.
     """
     scs = [scen.get(s, **(overrides or {})) for s in scenario_names]
     if quick:
@@ -143,25 +178,49 @@ def run_table(
     curves: dict = {s.name: {} for s in scs}
     seconds: dict = {}
     strips: dict = {s.name: {} for s in scs}
+    # Trace every (controller, group) rollout first, then compile them on a small thread
+    # pool while the main thread runs each as soon as it is compiled: XLA compiles (single
+    # threaded, tens of seconds per rollout on a CPU) overlap with each other and with the
+    # runs before them (docs/performance.md, "the full table").
+    jobs = []
     for ctrl in ctrls:
-        t0 = time.perf_counter()
         p = (params or {}).get(ctrl.name)
         p = ctrl.default_params() if p is None else p
         if ctrl.validate is not None:
             p = ctrl.validate(p)
         results[ctrl.name] = {}
+        seconds[ctrl.name] = 0.0
         for group in _group(scs):
+            t0 = time.perf_counter()
+            prep = prepare_group(ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s)
+            seconds[ctrl.name] += time.perf_counter() - t0
+            jobs.append(prep)
+
+    def compile_one(prep):
+        t0 = time.perf_counter()
+        return prep.lowered.compile(), time.perf_counter() - t0
+
+    pool = ThreadPoolExecutor(max_workers=max(1, compile_workers))
+    try:
+        futures = [pool.submit(compile_one, prep) for prep in jobs]
+        for prep, fut in zip(jobs, futures, strict=True):
+            ctrl = prep.controller
             if progress:
-                progress(f"{ctrl.name}: {', '.join(s.name for s in group)}")
-            out = run_group(ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s)
-            for sc in group:
+                progress(f"{ctrl.name}: {', '.join(s.name for s in prep.scenarios)}")
+            compiled, compile_s = fut.result()
+            t0 = time.perf_counter()
+            out = finish_group(prep, compiled)
+            # a controller's own work: tracing, its compiles (in the pool) and its runs
+            seconds[ctrl.name] += compile_s + time.perf_counter() - t0
+            for sc in prep.scenarios:
                 per_arm, logs, strip = out[sc.name]
                 results[ctrl.name][sc.name] = metrics.aggregate(per_arm)
                 rows += metrics.per_arm_rows(ctrl.name, sc.name, per_arm)
                 curves[sc.name][ctrl.name] = plots.mean_abs_goal_error(logs, sc.goals_array)
                 if strip is not None:
                     strips[sc.name][ctrl.name] = strip
-        seconds[ctrl.name] = time.perf_counter() - t0
+    finally:  # on an error, compiles not yet started are dropped
+        pool.shutdown(wait=False, cancel_futures=True)
     # keep the scenario order asked for
     results = {c: {s.name: results[c][s.name] for s in scs} for c in results}
     strips = {s: v for s, v in strips.items() if v}
