@@ -41,6 +41,7 @@ def _case(model, seed, **overrides):
         tau=jnp.asarray(rng.normal(size=7)),
         drive=jnp.zeros_like(z),
         n_bad=jnp.zeros((), jnp.int32),
+        image_err=jnp.zeros(()),
     )
     obs = Obs(
         q=jnp.asarray(panda.HOME + rng.normal(size=7) * 0.1),
@@ -130,6 +131,21 @@ def test_visual_drive_descends_the_image_free_energy(model):
 
     drive = mv.visual_drive(p, s, obs, goal)
     np.testing.assert_allclose(drive, -p.latent_gain * p.k_v * jax.grad(f)(s.z), rtol=1e-10)
+
+
+def test_slow_step_holds_the_image_error_of_its_frame(model):
+    """The image error read out is ||x_v - g_v(z)||_F of the last frame, with the z the
+    belief had when the frame arrived (before the update), and it is held between frames."""
+    p, s, obs, goal = _case(model, 8)
+    want = jnp.sqrt(jnp.sum((obs.image - mvae.decode_image(p.model, s.z)) ** 2))
+    s1 = mv.slow_step(p, s, obs, goal)
+    np.testing.assert_allclose(s1.image_err, want, rtol=1e-10)
+    s2, _ = mv.step(p, s1, obs, goal)
+    assert not np.allclose(s2.z, s1.z)  # the belief moved, the frame's error is held
+    np.testing.assert_allclose(mv.readout(p, s2, obs)["image_err"], want, rtol=1e-10)
+    off = mv.slow_step(p._replace(use_image=0.0), s, obs, goal)
+    np.testing.assert_allclose(off.image_err, want, rtol=1e-10)
+    np.testing.assert_array_equal(off.drive, 0.0)
 
 
 def test_bad_readings_are_held_and_torque_stays_finite(model):

@@ -104,13 +104,16 @@ class Params(NamedTuple):
 
 class State(NamedTuple):
     """z (L,) latent; mu_hi (2, 7) = [mu', mu'']; tau (7,) Nm; drive (L,) the held visual
-    z flow; n_bad () ticks with a non-finite reading or update."""
+    z flow; n_bad () ticks with a non-finite reading or update; image_err () the image
+    reconstruction error ||x_v - g_v(z)||_F of the last camera frame, against the belief's
+    prediction at that frame (computed by the slow step from its own decoder pass)."""
 
     z: Float[Array, " latent"]
     mu_hi: Float[Array, "2 7"]
     tau: Float[Array, "7"]
     drive: Float[Array, " latent"]
     n_bad: Array
+    image_err: Array
 
 
 def latent_gain(model: mvae.Model, qs: np.ndarray | None = None) -> float:
@@ -291,7 +294,23 @@ def init(params: Params, obs: Obs) -> State:
         tau=jnp.zeros((n,), dtype),
         drive=jnp.zeros_like(z),
         n_bad=jnp.zeros((), jnp.int32),
+        image_err=(
+            jnp.zeros((), dtype)
+            if obs.image is None
+            else _image_error(obs.image, _g_v(params, z)).astype(dtype)
+        ),
     )
+
+
+def _visual_update(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[Array, Array]:
+    """(visual drive, g_v(z)): see :func:`visual_drive`; the decoded image is returned for
+    the image error, so that no second decoder pass is needed."""
+    g, pullback = jax.vjp(lambda z: _g_v(params, z), state.z)
+    img, goal_prior = image_terms(params, predict=lambda b: b["g"])
+    priors = (goal_prior,) if goal.image is not None else ()
+    flow = fe.belief_flow({"g": g}, {"image": obs.image}, goal, (img,), priors, shift=None)
+    (flow_z,) = pullback(flow["g"])
+    return params.latent_gain * flow_z, g
 
 
 def visual_drive(params: Params, state: State, obs: Obs, goal: Goal) -> Array:
@@ -302,12 +321,12 @@ def visual_drive(params: Params, state: State, obs: Obs, goal: Goal) -> Array:
     back through one VJP of the decoder. Differentiating F(z) in one go would decode twice
     (once per term) and run two decoder VJPs: twice the camera-rate cost.
     """
-    g, pullback = jax.vjp(lambda z: _g_v(params, z), state.z)
-    img, goal_prior = image_terms(params, predict=lambda b: b["g"])
-    priors = (goal_prior,) if goal.image is not None else ()
-    flow = fe.belief_flow({"g": g}, {"image": obs.image}, goal, (img,), priors, shift=None)
-    (flow_z,) = pullback(flow["g"])
-    return params.latent_gain * flow_z
+    return _visual_update(params, state, obs, goal)[0]
+
+
+def _image_error(image: Array, predicted: Array) -> Array:
+    """||x_v - g_v(z)||_F, the paper's image reconstruction error."""
+    return jnp.sqrt(jnp.sum((image - predicted) ** 2))
 
 
 def _check_image(params: Params, image) -> None:
@@ -325,13 +344,18 @@ def slow_step(params: Params, state: State, obs: Obs, goal: Goal) -> State:
         return state
     _check_image(params, obs.image)
     on = jnp.asarray(params.use_image) > 0
-    drive = jax.lax.cond(
-        on,
-        lambda: visual_drive(params, state, obs, goal).astype(state.z.dtype),
-        lambda: jnp.zeros_like(state.z),
-    )
+    dtype = state.z.dtype
+
+    def seen():
+        drive, g = _visual_update(params, state, obs, goal)
+        return drive.astype(dtype), _image_error(obs.image, g).astype(dtype)
+
+    def unseen():  # vision switched off: no drive, the error still read out
+        return jnp.zeros_like(state.z), _image_error(obs.image, _g_v(params, state.z)).astype(dtype)
+
+    drive, err = jax.lax.cond(on, seen, unseen)
     ok = jnp.all(jnp.isfinite(drive))
-    return state._replace(drive=jnp.where(ok, drive, 0.0), n_bad=state.n_bad + (~ok))
+    return state._replace(drive=jnp.where(ok, drive, 0.0), n_bad=state.n_bad + (~ok), image_err=err)
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
@@ -360,14 +384,18 @@ def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Arr
         tau=jnp.where(ok, tau, state.tau),
         drive=state.drive,
         n_bad=state.n_bad + (~ok).astype(jnp.int32),
+        image_err=state.image_err,
     )
     return new, new.tau
 
 
 def readout(params: Params, state: State, obs: Obs) -> dict:
-    """mu_q = g_q(z); image_err = ||x_v - g_v(z)||_F (the paper's image reconstruction error);
-    z, the latent (logged, so predicted images can be decoded afterwards)."""
+    """mu_q = g_q(z); image_err = ||x_v - g_v(z)||_F (the paper's image reconstruction error)
+    of the last camera frame against the prediction the belief had when it arrived (held by
+    the slow step: the log ticks fall between frames, and decoding again there cost as much
+    as the visual update itself); z, the latent (logged, so predicted images can be decoded
+    afterwards)."""
     out = {"mu_q": _g_q(params, state.z), "z": state.z}
     if obs.image is not None:
-        out["image_err"] = jnp.sqrt(jnp.sum((obs.image - _g_v(params, state.z)) ** 2))
+        out["image_err"] = state.image_err
     return out
