@@ -1,7 +1,7 @@
 """Wall time of the paper table: every available controller x 5 experiments x 80 s.
 
 ``quick`` runs the ``--quick`` protocol (goals held 5 s) instead of the full 80 s one.
-Rollouts compile two at a time in background threads, overlapping the runs
+Rollouts are traced and compiled two at a time in background threads, overlapping the runs
 (:func:`maic_jax.experiments.run_table`); ``per_controller_s`` is each controller's own
 tracing + compile + run time, so these add up to more than ``table_wall_s``.
 """

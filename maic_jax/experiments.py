@@ -165,9 +165,9 @@ def run_table(
     """Every controller on every scenario (metrics aggregated over ``n_arms`` seeded arms).
 
     ``overrides``: Scenario fields replaced in every scenario (e.g. a single held goal).
-    ``compile_workers``: rollouts compiled at once in background threads (1: one at a time,
-    still ahead of the runs). ``seconds`` per controller sums its tracing, compiles and runs,
-    so with overlapping compiles the values add up to more than the table's wall time.
+    ``compile_workers``: rollouts traced and compiled at once in background threads (1: one
+    at a time, still ahead of the runs). ``seconds`` per controller sums its tracing,
+    compiles and runs, so with overlapping builds they add up to more than the wall time.
     """
     scs = [scen.get(s, **(overrides or {})) for s in scenario_names]
     if quick:
@@ -178,9 +178,9 @@ def run_table(
     curves: dict = {s.name: {} for s in scs}
     seconds: dict = {}
     strips: dict = {s.name: {} for s in scs}
-    # Trace every (controller, group) rollout first, then compile them on a small thread
-    # pool while the main thread runs each as soon as it is compiled: XLA compiles (single
-    # threaded, tens of seconds per rollout on a CPU) overlap with each other and with the
+    # Trace and compile every (controller, group) rollout on a small thread pool while the
+    # main thread runs each as soon as it is ready: tracing (~10 s) and XLA compiles (tens
+    # of seconds per rollout on a CPU, one thread each) overlap with each other and with the
     # runs before them (docs/performance.md, "the full table").
     jobs = []
     for ctrl in ctrls:
@@ -190,28 +190,24 @@ def run_table(
             p = ctrl.validate(p)
         results[ctrl.name] = {}
         seconds[ctrl.name] = 0.0
-        for group in _group(scs):
-            t0 = time.perf_counter()
-            prep = prepare_group(ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s)
-            seconds[ctrl.name] += time.perf_counter() - t0
-            jobs.append(prep)
+        jobs += [(ctrl, p, group) for group in _group(scs)]
 
-    def compile_one(prep):
+    def build(ctrl, p, group):
         t0 = time.perf_counter()
-        return prep.lowered.compile(), time.perf_counter() - t0
+        prep = prepare_group(ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s)
+        return prep, prep.lowered.compile(), time.perf_counter() - t0
 
     pool = ThreadPoolExecutor(max_workers=max(1, compile_workers))
     try:
-        futures = [pool.submit(compile_one, prep) for prep in jobs]
-        for prep, fut in zip(jobs, futures, strict=True):
-            ctrl = prep.controller
+        futures = [pool.submit(build, *job) for job in jobs]
+        for (ctrl, _, group), fut in zip(jobs, futures, strict=True):
             if progress:
-                progress(f"{ctrl.name}: {', '.join(s.name for s in prep.scenarios)}")
-            compiled, compile_s = fut.result()
+                progress(f"{ctrl.name}: {', '.join(s.name for s in group)}")
+            prep, compiled, build_s = fut.result()
             t0 = time.perf_counter()
             out = finish_group(prep, compiled)
-            # a controller's own work: tracing, its compiles (in the pool) and its runs
-            seconds[ctrl.name] += compile_s + time.perf_counter() - t0
+            # a controller's own work: tracing and compiles (in the pool), and its runs
+            seconds[ctrl.name] += build_s + time.perf_counter() - t0
             for sc in prep.scenarios:
                 per_arm, logs, strip = out[sc.name]
                 results[ctrl.name][sc.name] = metrics.aggregate(per_arm)
@@ -219,7 +215,7 @@ def run_table(
                 curves[sc.name][ctrl.name] = plots.mean_abs_goal_error(logs, sc.goals_array)
                 if strip is not None:
                     strips[sc.name][ctrl.name] = strip
-    finally:  # on an error, compiles not yet started are dropped
+    finally:  # on an error, builds not yet started are dropped
         pool.shutdown(wait=False, cancel_futures=True)
     # keep the scenario order asked for
     results = {c: {s.name: results[c][s.name] for s in scs} for c in results}
