@@ -126,10 +126,10 @@ def run(quick: bool = False, controllers=None, batches=None) -> dict:
             if name == "maic-vae" and b > (1024 if gpu else 16):
                 continue
             cases.append((name, b))
-    lowered, args = {}, {}
+    lowered, args, steps = {}, {}, {}
     for case in cases:
         try:
-            lowered[case], args[case], n = prepare(*case, n_steps)
+            lowered[case], args[case], steps[case] = prepare(*case, n_steps)
         except Exception as e:  # a missing model
             errors[f"{case[0]}@{case[1]}"] = f"{type(e).__name__}: {str(e)[:200]}"
     # CPU: compile one at a time, just before use (the 2 cores are the measurement)
@@ -143,7 +143,7 @@ def run(quick: bool = False, controllers=None, batches=None) -> dict:
         try:
             if isinstance(comp, Exception):
                 raise comp
-            r = measure(name, b, comp, args.pop(case), n, c_s)
+            r = measure(name, b, comp, args.pop(case), steps[case], c_s)
         except Exception as e:  # out of memory at the top batch sizes
             errors[f"{name}@{b}"] = f"{type(e).__name__}: {str(e)[:200]}"
             failed.add(name)
