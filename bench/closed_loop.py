@@ -76,27 +76,26 @@ def measure(name: str, batch: int, compiled, args, n_steps: int, compile_s: floa
             "compile_s": compile_s, "first_run_s": first_s, "finite": ok}  # fmt: skip
 
 
-def _compile_all(lowered: dict, parallel: bool) -> dict:
-    """{case: (compiled or exception, seconds)}. On a GPU host the XLA compiles (CPU work,
-    tens of seconds each for an MJX rollout) run in threads, several at once: compile time
-    is most of a time-boxed device call, and the host has many idle cores. Tracing stays in
-    the main thread (``lower``), only ``compile`` is threaded."""
-    from concurrent.futures import ThreadPoolExecutor
+def _compile(low) -> tuple:
+    """(compiled rollout or the exception raised, seconds)."""
+    t0 = time.perf_counter()
+    try:
+        return low.compile(), time.perf_counter() - t0
+    except Exception as e:  # noqa: BLE001  (reported per case)
+        return e, time.perf_counter() - t0
 
-    def one(low):
-        t0 = time.perf_counter()
-        try:
-            return low.compile(), time.perf_counter() - t0
-        except Exception as e:  # noqa: BLE001  (reported per case)
-            return e, time.perf_counter() - t0
 
-    if not parallel:
-        return {k: one(v) for k, v in lowered.items()}
+def _compile_all(lowered: dict) -> dict:
+    """{case: :func:`_compile` of it}, in threads, several at once. For a GPU host: the XLA
+    compiles (CPU work, tens of seconds each for an MJX rollout) are most of a time-boxed
+    device call, and the host has many idle cores. Tracing stays in the main thread
+    (``lower``), only ``compile`` is threaded."""
     import os
+    from concurrent.futures import ThreadPoolExecutor
 
     workers = max(1, min(len(lowered), (os.cpu_count() or 2) // 2))
     with ThreadPoolExecutor(max_workers=workers) as ex:
-        futs = {k: ex.submit(one, v) for k, v in lowered.items()}
+        futs = {k: ex.submit(_compile, v) for k, v in lowered.items()}
         return {k: f.result() for k, f in futs.items()}
 
 
@@ -133,13 +132,13 @@ def run(quick: bool = False, controllers=None, batches=None) -> dict:
         except Exception as e:  # a missing model
             errors[f"{case[0]}@{case[1]}"] = f"{type(e).__name__}: {str(e)[:200]}"
     # CPU: compile one at a time, just before use (the 2 cores are the measurement)
-    compiled = _compile_all(lowered, parallel=gpu) if gpu else {}
+    compiled = _compile_all(lowered) if gpu else {}
     failed = set()
     for case in lowered:
         name, b = case
         if name in failed:  # out of memory at a smaller size: larger ones fail too
             continue
-        comp, c_s = compiled[case] if gpu else _compile_all({case: lowered[case]}, False)[case]
+        comp, c_s = compiled[case] if gpu else _compile(lowered[case])
         try:
             if isinstance(comp, Exception):
                 raise comp

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -44,15 +46,12 @@ def time_calls(fn, carry, n: int, warm: int) -> dict:
 
 
 def save_partial(name: str, res: dict) -> None:
-    """Write ``res`` to ``$BENCH_PARTIAL_DIR/<name>-partial.json`` when that is set.
+    """Write ``res`` to ``$BENCH_PARTIAL_DIR/<name>_partial-<platform>.json`` when that is set.
 
     A module calls this after each finished row, so a run killed at its time box (the
     device calls have one) still leaves every figure it had measured."""
     d = os.environ.get("BENCH_PARTIAL_DIR")
     if d:
-        import json
-        from pathlib import Path
-
         meta = run_meta(f"python -m bench --only {name} (partial: rows finished so far)")
         path = Path(d) / f"{name}_partial-{meta['platform']}.json"
         path.write_text(json.dumps({**meta, **res}, indent=2, default=float))

@@ -94,7 +94,7 @@ def prepare_group(
     log: bool = True,
 ) -> PreparedGroup:
     """Build the plant, per-arm disturbances and keys of scenarios of one plant structure,
-    and lower their one batched rollout (tracing only; :func:`finish_group` compiles)."""
+    and lower their one batched rollout (tracing only; :func:`run_table` compiles it)."""
     plant = scen.build_plant(scs[0])
     dtype = plant.model.opt.timestep.dtype
     camera = _camera_for(controller, plant)
@@ -120,13 +120,12 @@ def prepare_group(
     )
 
 
-def finish_group(prep: PreparedGroup, compiled=None) -> dict:
-    """Run a prepared group (``compiled``: its compiled rollout, else compiled here).
+def finish_group(prep: PreparedGroup, compiled) -> dict:
+    """Run a prepared group with its compiled rollout (``prep.lowered.compile()``).
 
     Returns {scenario name: (per-arm metrics, logs or None, image strip or None)}; the strip
     (:func:`image_strip`) for controllers that see images and log their latent.
     """
-    compiled = prep.lowered.compile() if compiled is None else compiled
     res = compiled(*prep.args)
     res = jax.device_get(res._replace(final=None))
     strips = prep.camera is not None and prep.log and "z" in res.logs
@@ -141,12 +140,6 @@ def finish_group(prep: PreparedGroup, compiled=None) -> dict:
         strip = image_strip(camera_batch, prep.params, logs) if strips else None
         out[sc.name] = (per_arm, logs, strip)
     return out
-
-
-def run_group(controller, params, scs: Sequence[scen.Scenario], **kw) -> dict:
-    """One compiled batched rollout for scenarios of one plant structure (keywords of
-    :func:`prepare_group`); returns what :func:`finish_group` returns."""
-    return finish_group(prepare_group(controller, params, scs, **kw))
 
 
 def run_table(

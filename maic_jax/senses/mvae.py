@@ -114,9 +114,10 @@ class JointEncoder(nn.Module):
         return nn.Dense(self.cfg.hidden)(h)
 
 
-#: Per output phase ``a`` of a 4-tap, stride-2 transposed conv: (kernel taps, input padding).
-#: Per axis, ``y[2i] = K[0] x[i-1] + K[2] x[i]`` and ``y[2i+1] = K[1] x[i] + K[3] x[i+1]``.
-_PHASES = (((0, 2), (1, 0)), ((1, 3), (0, 1)))
+#: Per output phase ``a`` of a 4-tap, stride-2 transposed conv: (first kernel tap, input
+#: padding); the phase uses taps ``a`` and ``a + 2``. Per axis,
+#: ``y[2i] = K[0] x[i-1] + K[2] x[i]`` and ``y[2i+1] = K[1] x[i] + K[3] x[i+1]``.
+_PHASES = ((0, (1, 0)), (1, (0, 1)))
 
 
 def upsample_conv(
@@ -132,14 +133,15 @@ def upsample_conv(
     ``tests/test_mvae.py``) skip the products with the dilation's zeros (a quarter of the
     multiply-adds) and run on XLA:CPU's convolution fast path, which a dilated input does
     not: with this and one decoder pass per update, the MAIC-VAE visual update on the 2-core
-    CPU went from 20 to 8 ms (``docs/performance.md``). A single 3x3 convolution with 4 Co
-    outputs (one op instead of four) measured 16 ms in the same update; not kept.
+    CPU went from 19.6 to 8.3 ms (``docs/performance.md``, attempt 6). A single 3x3
+    convolution with 4 Co outputs (one op instead of four) was about 2x slower in a probe of
+    the same update; not kept.
     """
     rows = []
     for ta, pa in _PHASES:
         cols = []
         for tb, pb in _PHASES:
-            k = kernel[jnp.array(ta)][:, jnp.array(tb)]
+            k = kernel[ta::2, tb::2]  # (2, 2, Ci, Co): taps (ta, ta + 2) x (tb, tb + 2)
             cols.append(
                 jax.lax.conv_general_dilated(
                     x, k, (1, 1), (pa, pb), dimension_numbers=("NHWC", "HWIO", "NHWC")
