@@ -120,7 +120,8 @@ def run(quick: bool = False, controllers=None, batches=None) -> dict:
     for name in controllers:
         if name not in present:
             continue
-        for b in batches + ([1024] if gpu and name == "maic-vae" else []):
+        extra = [1024] if gpu and name == "maic-vae" and 1024 not in batches else []
+        for b in batches + extra:
             # images cost far more than the plant: cap the image batch on CPU
             if name == "maic-vae" and b > (1024 if gpu else 16):
                 continue

@@ -5,7 +5,9 @@
 #   bash bench/gpu_suite.sh OUT b        batched plant and closed loop
 #   bash bench/gpu_suite.sh OUT c        the 10,000-point full-vanilla gain search, then the
 #                                        batched closed loop (AIC, MAIC-GP, MAIC-VAE)
-#   bash bench/gpu_suite.sh OUT search   the gain search alone
+#   bash bench/gpu_suite.sh OUT search   the gain search alone (SEARCH_S box, SEARCH_CHUNK arms)
+#   bash bench/gpu_suite.sh OUT vaeloop  batched closed loop of MAIC-VAE with in-loop images
+#   bash bench/gpu_suite.sh OUT big      plant + AIC at 131,072 to 524,288 arms
 #   bash bench/gpu_suite.sh OUT sweeps   trials/s against batch size
 #   bash bench/gpu_suite.sh OUT mvae     50k image set with the in-loop camera, full MVAE, bench/vae
 # Device command: python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir
@@ -30,7 +32,7 @@ case $part in
 a)  # single-arm latencies (every controller), MPC plans, MAIC-VAE step and camera
   run 240 step_latency
   run 120 mpc
-  BENCH_VAE_PARTIAL=$r/vae-partial.json timeout 120 python3 bench/vae.py --no-rollouts > $r/vae-gpu.json
+  BENCH_VAE_PARTIAL=$r/vae-partial.json timeout 120 python3 -m bench.vae --no-rollouts > $r/vae-gpu.json
   ;;
 b)  # batched plant and closed loop (AIC, MAIC-GP, MAIC-VAE with in-loop images)
   run 150 plant
@@ -38,15 +40,16 @@ b)  # batched plant and closed loop (AIC, MAIC-GP, MAIC-VAE with in-loop images)
   ;;
 c|search)  # the 10,000-point search of the full vanilla protocol (one chunk), then trials/s
   echo "== 10k search ($(date +%T))"
-  timeout "${SEARCH_S:-400}" python3 - "$r" <<'PY'
+  timeout "${SEARCH_S:-400}" python3 - "$r" "${SEARCH_CHUNK:-10000}" <<'PY'
 import json, sys, maic_jax
 from maic_jax import precision
 precision.configure()
 import jax
 import bench.sweeps as s
 from bench.common import run_meta
-r = s.gain_search_time(10_000, chunk=10_000)
-r.update(run_meta("bash bench/gpu_suite.sh OUT search  (bench.sweeps.gain_search_time(10_000, chunk=10_000))"))
+chunk = int(sys.argv[2])
+r = s.gain_search_time(10_000, chunk=chunk)
+r.update(run_meta(f"bash bench/gpu_suite.sh OUT search  (bench.sweeps.gain_search_time(10_000, chunk={chunk}))"))
 open(f"{sys.argv[1]}/gain_search_10k-gpu.json", "w").write(json.dumps(r, indent=2, default=float))
 print(r)
 PY
@@ -54,6 +57,12 @@ PY
   ;;&
 c)  # then the batched closed loop (compiles run in parallel threads)
   run "${CLOSED_S:-220}" closed_loop
+  ;;
+vaeloop)  # MAIC-VAE with in-loop images, batched (compiles in parallel threads)
+  BENCH_CONTROLLERS=maic-vae BENCH_BATCHES=1,256,1024 run "${CLOSED_S:-500}" closed_loop
+  ;;
+big)  # plant + AIC at the largest batches (the 1000x-baseline target)
+  BENCH_CONTROLLERS=aic BENCH_BATCHES=131072,262144,524288 run "${CLOSED_S:-500}" closed_loop
   ;;
 sweeps)  # trials/s against batch size
   run "${SWEEPS_S:-150}" sweeps
@@ -64,11 +73,15 @@ mvae)  # 50k images (in-loop camera), the full MVAE, its figures and latency
   ( time timeout 180 python3 train/make_image_data.py --n 50000 --out $d ) 2>&1 | tail -5
   echo "== full MVAE ($(date +%T))"
   timeout 250 python3 train/train_mvae.py --config full --data $d --out $ck --no-progress
-  cp $ck/meta.json $r/mvae_full_meta.json; cp $ck/meta.json $ck/model.msgpack "$out"/; pack
+  cp $ck/meta.json $r/mvae_full_meta.json; cp $ck/meta.json $ck/model.msgpack "$out"/
+  python3 -m bench.mvae_train --from-meta $ck/meta.json --out $r/mvae_train-gpu.json \
+    --jax-version "$(python3 -c 'import jax; print(jax.__version__)')" --date "$(date +%F)" \
+    --command "bash bench/gpu_suite.sh OUT mvae  (train/train_mvae.py --config full, 50k set)"
+  pack
   echo "== figures ($(date +%T))"
   timeout 40 python3 train/train_mvae.py --data $d --out $ck --figures "$out"
   echo "== vae bench ($(date +%T))"
-  BENCH_VAE_PARTIAL=$r/vae-full-partial.json timeout 100 python3 bench/vae.py --checkpoint=$ck > $r/vae_full-gpu.json
+  BENCH_VAE_PARTIAL=$r/vae-full-partial.json timeout 100 python3 -m bench.vae --checkpoint=$ck > $r/vae_full-gpu.json
   ;;
 esac
 echo "== done $(date +%T)"

@@ -85,3 +85,59 @@ def run(quick: bool = False) -> dict:
         steps_per_epoch=int(meta["steps_per_epoch"]),
     )
     return out
+
+
+def from_meta(meta: dict, command: str) -> dict:
+    """The same figures from a finished training run's ``meta.json`` (``train/train_mvae.py``
+    records each epoch's end, seconds since the run started, in ``epoch_end_s_this_run``):
+    how a GPU run of the full configuration on the device machine is reported, where the
+    training itself is the measurement."""
+    ends = [float(t) for t in meta["epoch_end_s_this_run"]]
+    times = [ends[0]] + [b - a for a, b in zip(ends, ends[1:], strict=False)]
+    later = times[1:] if len(times) > 1 else times
+    s_epoch = sum(later) / len(later)
+    n_train = int(meta["n_train"])
+    return {
+        "platform": "gpu" if "NVIDIA" in str(meta.get("device", "")) else "cpu",
+        "device_kind": meta.get("device"),
+        "data": {"n": meta["dataset"]["n"], "image_path": meta["dataset"]["image_path"]},
+        "config": "full",
+        "n_samples": int(meta["dataset"]["n"]),
+        "n_train": n_train,
+        "batch": int(meta["train"]["batch"]),
+        "epochs": len(times),
+        "n_params": int(meta["n_params"]),
+        "train_wall_s": float(meta["train_wall_s"]),
+        "epoch_s": times,
+        "s_per_epoch": s_epoch,
+        "s_per_epoch_includes_compile": len(times) == 1,
+        "samples_per_s": n_train / s_epoch,
+        "steps_per_epoch": int(meta["steps_per_epoch"]),
+        "eval_last": meta["history"][-1]["eval"]["both"],
+        "command": command,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bench.mvae_train --from-meta META --out FILE``: write :func:`from_meta`."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m bench.mvae_train", description=main.__doc__)
+    ap.add_argument("--from-meta", required=True, help="meta.json of a finished training run")
+    ap.add_argument("--out", required=True, help="JSON file to write")
+    ap.add_argument("--command", default="train/train_mvae.py --config full (meta.json)")
+    ap.add_argument("--jax-version", default=None, help="jax version of the training run")
+    ap.add_argument("--date", default=None, help="date of the training run")
+    args = ap.parse_args(argv)
+    res = from_meta(json.loads(Path(args.from_meta).read_text()), args.command)
+    for key, v in (("jax_version", args.jax_version), ("date", args.date)):
+        if v:
+            res[key] = v
+    Path(args.out).write_text(json.dumps(res, indent=2))
+    print(f"wrote {args.out}: {res['s_per_epoch']:.2f} s/epoch on {res['device_kind']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 HEADER = """# Benchmarks
@@ -64,7 +65,11 @@ def render(results_dir: Path, doc: Path) -> None:
     plot_at = len(parts)
     curves = {}
     for f in files:
-        res = json.loads(f.read_text())
+        try:
+            res = json.loads(f.read_text())
+        except json.JSONDecodeError as e:  # one bad file must not hide the others
+            print(f"bench.render: skipping {f}: not JSON ({e})", file=sys.stderr)
+            continue
         parts.append(f"\n## {f.stem}\n")
         parts.append(
             f"Machine: {res.get('platform')} / {res.get('device_kind')} on {res.get('host')} "

@@ -5,7 +5,8 @@ For each name in :func:`maic_jax.controllers.names` (so controllers that land la
 picked up unchanged): ``jax.jit(step)`` on that device, with the arm at home and the
 goal q_d1; warm calls first, then ``n`` timed calls, each one ``block_until_ready`` and
 timed with ``time.perf_counter`` (state fed back, as in the loop). Reports median and p99
-in microseconds, and the same for ``slow_step`` where a controller has one. Readings a
+in microseconds, and the same for ``slow_step`` (and ``slow_step_fixed_params``) where a
+controller has one. Readings a
 controller asks for through ``SENSES`` are provided: ``ee`` from the forward kinematics,
 ``image`` as a black 128x128 frame (the step's cost does not depend on the pixels; rendering
 is not part of the step). A controller that cannot be built here (e.g. missing trained
@@ -118,6 +119,11 @@ def measure(name: str, n: int, warm: int) -> dict:
             out["slow_every"] = int(getattr(mod, "SLOW_EVERY", 1))
             out["slow_step"] = time_calls(
                 lambda s: slow(params, s, obs, goal), state0, max(n // 10, 20), warm
+            )
+            # and with params baked in, as for step_fixed_params
+            slow_fixed = jax.jit(lambda s, o, g: mod.slow_step(params, s, o, g))
+            out["slow_step_fixed_params"] = time_calls(
+                lambda s: slow_fixed(s, obs, goal), state0, max(n // 10, 20), warm
             )
     if name in TARGET_US:
         out["target_us"] = TARGET_US[name]

@@ -115,6 +115,10 @@ def gain_search_time(
     names = [d.name for d in space]
     first = []
 
+    from bench.common import save_partial
+
+    t_start = time.perf_counter()
+
     def ev(ids):
         t = time.perf_counter()
         p = ss.to_params(space, pb.base_params, values[ids], broadcast=False)
@@ -123,6 +127,13 @@ def gain_search_time(
         print(
             f"gain search: chunk {len(first)} of {len(ids)} trials in {first[-1]:.1f} s", flush=True
         )
+        # each finished chunk's time, kept if the search is stopped at a time box
+        save_partial(
+            "gain_search",
+            {"n_points": n_points, "chunk": chunk, "n_steps": pb.timing.n_steps,
+             "chunk_s": first, "trials_done": len(first) * chunk,
+             "elapsed_s": time.perf_counter() - t_start},
+        )  # fmt: skip
         return {**{d.column: values[ids, j] for j, d in enumerate(space)}, **res}
 
     tmp = tempfile.mkdtemp() if out is None else out

@@ -4,7 +4,10 @@ and batched closed-loop throughput with in-loop images.
 Figures (median of warm, jitted calls, one arm):
 
 - ``fast_step_us``: the 1 kHz tick (joint-space belief flow through g_q, action).
-- ``slow_step_us``: the camera-rate update (VJP of the 128x128 image decoder g_v).
+- ``slow_step_us``: the camera-rate update (VJP of the 128x128 image decoder g_v);
+  ``slow_step_subpixel_us`` / ``slow_step_dilated_us``: the same with each form of the
+  decoder's transposed convs (``mvae.UPCONV_METHODS``; the default picks one per backend);
+  ``*_fixed_params_us``: params baked into the compiled function (a deployed loop).
 - ``camera_us``: one in-loop 128x128 frame (analytic ray casting); ``camera_mjx_ray_us``:
   the same frame by ``mjx.ray`` (the alternative we did not choose), for comparison.
 - ``tick_with_vision_us``: camera + slow step + fast step: the worst tick, i.e. what the
@@ -23,12 +26,15 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import maic_jax  # noqa: E402,F401  (first: XLA flags, and MJX imported with stdout captured)
+
+# isort: split
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-import maic_jax  # noqa: E402,F401
+from bench.common import run_meta  # noqa: E402
 from maic_jax import panda, precision, rollout  # noqa: E402
 from maic_jax import plant as plant_lib  # noqa: E402
 from maic_jax import scenarios as scen  # noqa: E402
@@ -65,7 +71,12 @@ def _mjx_ray_camera(mj_model, size: int):
     return frame
 
 
-def run(quick: bool = False, checkpoint: str | None = None, rollouts: bool = True) -> dict:
+def run(
+    quick: bool = False,
+    checkpoint: str | None = None,
+    rollouts: bool = True,
+    command: str = "python -m bench --only vae",
+) -> dict:
     precision.configure()
     dtype = precision.float_dtype()
     if checkpoint is not None:
@@ -83,9 +94,7 @@ def run(quick: bool = False, checkpoint: str | None = None, rollouts: bool = Tru
     goal = Goal(q=gq, image=cam(gq).astype(dtype))
     state = jax.jit(mv.init)(params, obs)
     n = 20 if quick else 100
-    out: dict = {
-        "platform": jax.default_backend(),
-        "device_kind": jax.devices()[0].device_kind,
+    out: dict = run_meta(command) | {
         "dtype": str(jnp.dtype(dtype)),
         "image_size": size,
         "latent": params.model.cfg.latent,
@@ -95,6 +104,15 @@ def run(quick: bool = False, checkpoint: str | None = None, rollouts: bool = Tru
     }
     out["fast_step_us"] = _median_us(jax.jit(mv.step), params, state, obs, goal, n=n)
     out["slow_step_us"] = _median_us(jax.jit(mv.slow_step), params, state, obs, goal, n=n)
+    # the decoder's two transposed-conv forms (mvae.UPCONV_METHODS; "auto" picks one)
+    for m in ("subpixel", "dilated"):
+        pm = params._replace(model=params.model.replace(upconv=m))
+        out[f"slow_step_{m}_us"] = _median_us(jax.jit(mv.slow_step), pm, state, obs, goal, n=n)
+    # params baked into the compiled function, as a deployed fixed-gain loop has them
+    # (maic_jax.realtime): no per-call argument handling of the decoder's weights
+    for key, f in (("fast", mv.step), ("slow", mv.slow_step)):
+        baked = jax.jit(lambda s, o, g, f=f: f(params, s, o, g))
+        out[f"{key}_step_fixed_params_us"] = _median_us(baked, state, obs, goal, n=n)
     out["camera_us"] = _median_us(jax.jit(cam), q, n=n)
     out["camera_mjx_ray_us"] = _median_us(
         jax.jit(_mjx_ray_camera(plant.mj_model, size)), q, n=max(5, n // 10)
@@ -160,6 +178,7 @@ if __name__ == "__main__":
     print(
         json.dumps(
             run(
+                command="python -m bench.vae " + " ".join(sys.argv[1:]),
                 quick="--quick" in sys.argv,
                 rollouts="--no-rollouts" not in sys.argv,
                 checkpoint=next(

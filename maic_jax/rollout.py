@@ -86,7 +86,8 @@ def make_goals(
     if "image" in senses:
         if camera is None:
             raise ValueError("goal images need a camera")
-        image = jax.vmap(camera)(q)
+        # jitted: run eagerly, the camera's MJX kinematics go op by op (~15 s on a CPU)
+        image = jax.jit(jax.vmap(camera))(q)
     return Goal(q=q, ee=ee, image=image)
 
 
@@ -149,11 +150,13 @@ def simulate(
     q0: jax.Array,
     camera: Callable | None = None,
     log: bool = True,
+    carry: Carry | None = None,
 ):
     """Run one arm through the protocol. Returns (final Carry, logs or None).
 
     ``logs`` (one row per log tick): ``t`` (), ``q`` (7,), ``tau`` (7,), ``goal`` () index,
-    plus the controller's readout entries of rank <= 1.
+    plus the controller's readout entries of rank <= 1. ``carry``: the initial Carry
+    (default :func:`initial_carry`).
     """
     dtype = model.opt.timestep.dtype
     senses = controller.senses
@@ -241,10 +244,8 @@ def simulate(
             c = ticks(c, tm.log_every)
         return log_row(c)
 
-    ps = plant_lib.init(plant, model, q0, key)
-    image0 = camera(q0) if wants_image else None
-    cs = controller.init(params, read(ps, image0))
-    carry = Carry(ps, cs, _zero_acc(dtype), image0)
+    if carry is None:
+        carry = initial_carry(plant, controller, params, dist, key, model, q0, camera)
     if slow > tm.log_every:
         # blocks of `slow` ticks, each holding slow // log_every log periods
         def block(c: Carry, _):
@@ -262,6 +263,29 @@ def simulate(
     else:
         carry, logs = jax.lax.scan(log_period, carry, None, length=tm.n_logs)
     return carry, logs
+
+
+def initial_carry(
+    plant: plant_lib.Plant,
+    controller: Controller,
+    params,
+    dist: plant_lib.Disturbance,
+    key: jax.Array,
+    model: mjx.Model,
+    q0: jax.Array,
+    camera: Callable | None = None,
+) -> Carry:
+    """One arm's state at t = 0: plant at ``q0``, the controller's ``init`` on its first
+    readings (and first camera frame), zero error sums."""
+    dtype = model.opt.timestep.dtype
+    wants_image = "image" in controller.senses
+    tick_senses = tuple(s for s in controller.senses if s != "image")
+    ps = plant_lib.init(plant, model, q0, key)
+    image0 = camera(q0) if wants_image else None
+    obs = plant_lib.observe(dist, ps, tick_senses)
+    obs = obs._replace(image=image0) if wants_image else obs
+    cs = controller.init(params, obs)
+    return Carry(ps, cs, _zero_acc(dtype), image0)
 
 
 class Result(NamedTuple):
@@ -291,9 +315,12 @@ def make_runner(
     randomisation: ``model_in_axes=scenarios.model_in_axes(model)``).
     """
 
-    def one(params, dist, key, model, goals, q0):
+    def init(params, dist, key, model, goals, q0):
+        return initial_carry(plant, controller, params, dist, key, model, q0, camera)
+
+    def one(params, dist, key, model, goals, q0, carry):
         carry, logs = simulate(
-            plant, controller, tm, params, dist, key, model, goals, q0, camera, log
+            plant, controller, tm, params, dist, key, model, goals, q0, camera, log, carry
         )
         ps = carry.plant
         flags = {
@@ -303,7 +330,18 @@ def make_runner(
         }
         return Result(acc=carry.acc, flags=flags, logs=logs, final=carry)
 
-    batched = jax.vmap(one, in_axes=(params_in_axes, 0, 0, model_in_axes, None, None))
+    axes = (params_in_axes, 0, 0, model_in_axes, None, None)
+
+    def batched(params, dist, key, model, goals, q0):
+        # The initial carries are made by a vmap of their own, so that every carry leaf
+        # enters the rollout's scans batched. Built inside the rollout's vmap, leaves such
+        # as the tick counter and the error sums start unbatched and become batched in the
+        # body; vmap's scan rule then batches the body twice to find that fixed point, at
+        # every level of the nested scans (log period, camera block, ticks): most of the
+        # rollout's tracing time (docs/performance.md, attempt 10).
+        carry = jax.vmap(init, in_axes=axes)(params, dist, key, model, goals, q0)
+        return jax.vmap(one, in_axes=axes + (0,))(params, dist, key, model, goals, q0, carry)
+
     return jax.jit(batched)
 
 

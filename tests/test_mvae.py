@@ -129,28 +129,46 @@ def test_bad_training_inputs(tiny_data, tmp_path):
         mvae.Config(image_size=128, dec_s0=4).check()
 
 
+@pytest.mark.parametrize("method", ["subpixel", "dilated"])
 @pytest.mark.parametrize("n,ci,co", [(8, 16, 8), (5, 3, 2)])
-def test_upsample_conv_equals_flax_conv_transpose(n, ci, co):
-    """The decoder's sub-pixel up-convolution is flax's ConvTranspose (4x4, stride 2, SAME)
-    with the same parameters: same values, and the same parameter names and initial values
-    (checkpoints trained with either load in the other)."""
+def test_upsample_conv_equals_flax_conv_transpose(n, ci, co, method):
+    """The decoder's up-convolution (either form) is flax's ConvTranspose (4x4, stride 2,
+    SAME) with the same parameters: same values, and the same parameter names and initial
+    values (checkpoints trained with either load in the other)."""
     import flax.linen as nn
 
     x = jax.random.normal(jax.random.PRNGKey(0), (2, n, n, ci), jnp.float32)
     ref = nn.ConvTranspose(co, (4, 4), strides=(2, 2), padding="SAME")
     v = ref.init(jax.random.PRNGKey(1), x)
     assert jax.tree.all(
-        jax.tree.map(jnp.array_equal, v, mvae.UpConv(co).init(jax.random.PRNGKey(1), x))
+        jax.tree.map(jnp.array_equal, v, mvae.UpConv(co, method).init(jax.random.PRNGKey(1), x))
     )
     k = jax.random.normal(jax.random.PRNGKey(2), (4, 4, ci, co), jnp.float32)
     b = jax.random.normal(jax.random.PRNGKey(3), (co,), jnp.float32)
     want = ref.apply({"params": {"kernel": k, "bias": b}}, x)
-    got = mvae.upsample_conv(x, k, b)
+    got = mvae.upsample_conv(x, k, b, method)
     assert got.shape == want.shape == (2, 2 * n, 2 * n, co)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     # an off-by-one tap or phase would fail on any output pixel: check the gradient too
-    gx = jax.grad(lambda x: (mvae.upsample_conv(x, k, b) * want).sum())(x)
+    gx = jax.grad(lambda x: (mvae.upsample_conv(x, k, b, method) * want).sum())(x)
     gx_ref = jax.grad(lambda x: (ref.apply({"params": {"kernel": k, "bias": b}}, x) * want).sum())(
         x
     )
     np.testing.assert_allclose(gx, gx_ref, rtol=1e-4, atol=1e-4)
+
+
+def test_upsample_conv_method_is_checked():
+    x = jnp.zeros((1, 4, 4, 2), jnp.float32)
+    with pytest.raises(ValueError, match="method must be one of"):
+        mvae.upsample_conv(x, jnp.zeros((4, 4, 2, 3)), jnp.zeros(3), "fft")
+
+
+def test_decoder_forms_agree_on_a_trained_model(uninterrupted):
+    """A model's g_v is the same function with either transposed-conv form (the static
+    ``upconv`` choice), on a trained checkpoint's parameters."""
+    model = uninterrupted[0]
+    z = jax.random.normal(jax.random.PRNGKey(5), (model.cfg.latent,), jnp.float32)
+    sub = mvae.decode_image(model.replace(upconv="subpixel"), z)
+    dil = mvae.decode_image(model.replace(upconv="dilated"), z)
+    np.testing.assert_allclose(sub, dil, rtol=1e-5, atol=1e-6)
+    assert float(jnp.std(sub)) > 0.01  # not a trivially equal (constant) image

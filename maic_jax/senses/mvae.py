@@ -120,12 +120,25 @@ class JointEncoder(nn.Module):
 _PHASES = ((0, (1, 0)), (1, (0, 1)))
 
 
+#: How :func:`upsample_conv` computes the transposed conv: ``"subpixel"`` (four 2x2 convs),
+#: ``"dilated"`` (``lax.conv_transpose``, as flax's ConvTranspose) or ``"auto"``: sub-pixel
+#: on a CPU, dilated on other backends. On the H100 the visual update was 0.88 ms with the
+#: dilated form (and two decoder passes) but 1.28 ms with the sub-pixel one (and one pass):
+#: the four small convs and the interleave cost more kernel launches than they save
+#: (``docs/performance.md``, attempt 12).
+UPCONV_METHODS = ("auto", "subpixel", "dilated")
+
+
 def upsample_conv(
-    x: Float[Array, "B n n Ci"], kernel: Float[Array, "4 4 Ci Co"], bias: Float[Array, " Co"]
+    x: Float[Array, "B n n Ci"],
+    kernel: Float[Array, "4 4 Ci Co"],
+    bias: Float[Array, " Co"],
+    method: str = "subpixel",
 ) -> Float[Array, "B 2n 2n Co"]:
     """``flax.linen.ConvTranspose(Co, (4, 4), strides=(2, 2), padding="SAME")`` computed as
     four stride-1 2x2 convolutions at the input resolution, one per output phase (a, b),
-    interleaved (the sub-pixel form).
+    interleaved (the sub-pixel form; ``method="dilated"``: ``lax.conv_transpose``, flax's
+    own lowering, ``"auto"``: see :data:`UPCONV_METHODS`).
 
     The transposed conv is a conv over the input dilated by 2 (``lhs_dilation``): per output
     axis, ``y[2i + a]`` sums two kernel taps against two neighbouring inputs (``_PHASES``).
@@ -137,6 +150,13 @@ def upsample_conv(
     convolution with 4 Co outputs (one op instead of four) was about 2x slower in a probe of
     the same update; not kept.
     """
+    if method not in UPCONV_METHODS:
+        raise ValueError(f"upsample_conv: method must be one of {UPCONV_METHODS}, got {method!r}")
+    if method == "auto":
+        method = "subpixel" if jax.default_backend() == "cpu" else "dilated"
+    if method == "dilated":
+        dn = ("NHWC", "HWIO", "NHWC")
+        return jax.lax.conv_transpose(x, kernel, (2, 2), "SAME", dimension_numbers=dn) + bias
     rows = []
     for ta, pa in _PHASES:
         cols = []
@@ -156,9 +176,10 @@ def upsample_conv(
 class UpConv(nn.Module):
     """A 4x4, stride-2, "SAME" transposed conv with the parameters of ``nn.ConvTranspose``
     (same names, shapes and initialisers, so checkpoints of either load in both), computed
-    by :func:`upsample_conv`."""
+    by :func:`upsample_conv` (``method``: :data:`UPCONV_METHODS`)."""
 
     features: int
+    method: str = "auto"
 
     @nn.compact
     def __call__(self, x: Float[Array, "B n n Ci"]) -> Float[Array, "B 2n 2n Co"]:
@@ -166,7 +187,7 @@ class UpConv(nn.Module):
         # flax's default param dtype (float32 also under x64), as nn.ConvTranspose
         kernel = self.param("kernel", nn.initializers.lecun_normal(), shape, jnp.float32)
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-        return upsample_conv(x, kernel.astype(x.dtype), bias.astype(x.dtype))
+        return upsample_conv(x, kernel.astype(x.dtype), bias.astype(x.dtype), self.method)
 
 
 class ImageDecoder(nn.Module):
@@ -175,6 +196,7 @@ class ImageDecoder(nn.Module):
     The transposed convs are :class:`UpConv` (named as flax names ``nn.ConvTranspose``)."""
 
     cfg: Config
+    upconv: str = "auto"
 
     @nn.compact
     def __call__(
@@ -184,7 +206,7 @@ class ImageDecoder(nn.Module):
         h = nn.relu(nn.Dense(c.dec_s0 * c.dec_s0 * c.dec_channels[0])(z))
         h = h.reshape(z.shape[0], c.dec_s0, c.dec_s0, c.dec_channels[0])
         for i, ch in enumerate(c.dec_channels):
-            h = nn.relu(UpConv(ch, name=f"ConvTranspose_{i}")(h))
+            h = nn.relu(UpConv(ch, self.upconv, name=f"ConvTranspose_{i}")(h))
         h = nn.Conv(1, (3, 3), padding="SAME")(h)
         return nn.sigmoid(h[..., 0] + offset)
 
@@ -203,12 +225,13 @@ class JointDecoder(nn.Module):
 
 class MVAE(nn.Module):
     cfg: Config
+    upconv: str = "auto"  # how the image decoder's transposed convs run (UPCONV_METHODS)
 
     def setup(self):
         self.enc_v = ImageEncoder(self.cfg)
         self.enc_q = JointEncoder(self.cfg)
         self.head = nn.Dense(2 * self.cfg.latent)
-        self.dec_v = ImageDecoder(self.cfg)
+        self.dec_v = ImageDecoder(self.cfg, self.upconv)
         self.dec_q = JointDecoder(self.cfg)
 
     def encode(self, x_v, x_q_norm, m_v, m_q):
@@ -255,16 +278,19 @@ class Model:
     """A trained (or freshly initialised) MVAE: static config + params + data stats.
 
     A pytree whose leaves are the params and the stats (``cfg`` is static), so it can sit
-    inside a controller's params and cross ``jit``.
+    inside a controller's params and cross ``jit``. ``upconv`` (static): how the image
+    decoder computes its transposed convs (:data:`UPCONV_METHODS`; the same function and
+    parameters either way).
     """
 
     cfg: Config = struct.field(pytree_node=False)
     params: dict
     stats: Stats
+    upconv: str = struct.field(pytree_node=False, default="auto")
 
     @property
     def net(self) -> MVAE:
-        return MVAE(self.cfg)
+        return MVAE(self.cfg, self.upconv)
 
 
 def init(cfg: Config, key: Array, stats: Stats) -> Model:
