@@ -96,6 +96,9 @@ class Carry(NamedTuple):
     ctrl: Any
     acc: dict
     image: Any = None  # the camera frame held between frames (image sense only)
+    # this tick's readings (Obs, no image), taken at the end of the previous tick's plant
+    # step: computed once and carried, not recomputed where they are used (see control_tick)
+    reading: Any = None
 
 
 def _zero_acc(dtype) -> dict:
@@ -169,9 +172,8 @@ def simulate(
         raise ValueError("the controller needs images: pass a camera to the rollout")
     n_goals = goals.q.shape[0]
 
-    def read(ps, image):
-        obs = plant_lib.observe(dist, ps, tick_senses)
-        return obs._replace(image=image) if wants_image else obs
+    def read(c: Carry, image):
+        return c.reading._replace(image=image) if wants_image else c.reading
 
     def segment(tick):
         seg = jnp.minimum(tick // tm.hold_steps, n_goals - 1)
@@ -185,7 +187,7 @@ def simulate(
 
     def control_tick(c: Carry, _):
         ps = c.plant
-        obs = read(ps, c.image)
+        obs = read(c, c.image)
         _, mask = segment(ps.tick)
         goal = goal_at(ps.tick)
         cs, tau = controller.step(params, c.ctrl, obs, goal)
@@ -193,7 +195,12 @@ def simulate(
         acc = dict(c.acc)
         acc["goal"] = _accumulate(acc["goal"], q_true - goal.q, mask, True)
         ps = plant_lib.step(plant, model, dist, ps, tau)
-        return c._replace(plant=ps, ctrl=cs, acc=acc), None
+        # The next tick's readings, made here and carried across the loop boundary: made at
+        # their point of use, XLA:CPU fused the sensor-noise draw (an erf_inv polynomial)
+        # into the controller's wide fusions (MAIC-GP's 500-point kernel) and recomputed it
+        # for every element: ~250 us a tick (docs/performance.md, attempt 13).
+        reading = plant_lib.observe(dist, ps, tick_senses)
+        return c._replace(plant=ps, ctrl=cs, acc=acc, reading=reading), None
 
     def ticks(c: Carry, n: int) -> Carry:
         return jax.lax.scan(control_tick, c, None, length=n)[0]
@@ -203,12 +210,12 @@ def simulate(
         image = camera(plant_lib.true_state(c.plant)[0]) if wants_image else c.image
         cs = c.ctrl
         if controller.slow_step is not None:
-            cs = controller.slow_step(params, cs, read(c.plant, image), goal_at(c.plant.tick))
+            cs = controller.slow_step(params, cs, read(c, image), goal_at(c.plant.tick))
         return ticks(c._replace(ctrl=cs, image=image), n)
 
     def log_row(c: Carry):
         ps = c.plant
-        obs = read(ps, c.image)
+        obs = read(c, c.image)
         seg, mask = segment(ps.tick)
         ro = controller.readout(params, c.ctrl, obs)
         q_true, _ = plant_lib.true_state(ps)
@@ -252,7 +259,7 @@ def simulate(
             image = camera(plant_lib.true_state(c.plant)[0]) if wants_image else c.image
             cs = c.ctrl
             if controller.slow_step is not None:
-                obs = read(c.plant, image)
+                obs = read(c, image)
                 cs = controller.slow_step(params, cs, obs, goal_at(c.plant.tick))
             c = c._replace(ctrl=cs, image=image)
             return jax.lax.scan(log_period, c, None, length=slow // tm.log_every)
@@ -282,10 +289,9 @@ def initial_carry(
     tick_senses = tuple(s for s in controller.senses if s != "image")
     ps = plant_lib.init(plant, model, q0, key)
     image0 = camera(q0) if wants_image else None
-    obs = plant_lib.observe(dist, ps, tick_senses)
-    obs = obs._replace(image=image0) if wants_image else obs
-    cs = controller.init(params, obs)
-    return Carry(ps, cs, _zero_acc(dtype), image0)
+    reading = plant_lib.observe(dist, ps, tick_senses)
+    cs = controller.init(params, reading._replace(image=image0) if wants_image else reading)
+    return Carry(ps, cs, _zero_acc(dtype), image0, reading)
 
 
 class Result(NamedTuple):
