@@ -38,9 +38,9 @@ b)  # batched plant and closed loop (AIC, MAIC-GP, MAIC-VAE with in-loop images)
   run 150 plant
   run 400 closed_loop
   ;;
-c|search)  # the 10,000-point search of the full vanilla protocol (one chunk), then trials/s
+c|search)  # the 10,000-point search of the full vanilla protocol (SEARCH_CHUNK arms a chunk)
   echo "== 10k search ($(date +%T))"
-  timeout "${SEARCH_S:-400}" python3 - "$r" "${SEARCH_CHUNK:-10000}" <<'PY'
+  timeout "${SEARCH_S:-400}" python3 - "$r" "${SEARCH_CHUNK:-2500}" <<'PY'
 import json, sys, maic_jax
 from maic_jax import precision
 precision.configure()
