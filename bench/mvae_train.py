@@ -67,24 +67,44 @@ def run(quick: bool = False) -> dict:
         mvae.fit(images, q, var, cfg, tc, tmp, progress=False, log=log)
         wall = time.perf_counter() - t0
         meta = mvae.read_meta(tmp)
-    later = times[1:] if len(times) > 1 else times
-    n_train = int(meta["n_train"])
-    s_epoch = sum(later) / len(later)
     out.update(
         config=name,
         n_samples=n,
-        n_train=n_train,
         batch=tc.batch,
         epochs=epochs,
-        n_params=int(meta["n_params"]),
         train_wall_s=wall,
-        epoch_s=times,
-        s_per_epoch=s_epoch,
-        s_per_epoch_includes_compile=len(times) == 1,
-        samples_per_s=n_train / s_epoch,
-        steps_per_epoch=int(meta["steps_per_epoch"]),
+        **_epoch_figures(times, meta),
     )
     return out
+
+
+def _epoch_figures(times: list[float], meta: dict) -> dict:
+    """Per-epoch figures from the epochs' wall times (the first includes compilation) and the
+    run's ``meta.json``."""
+    later = times[1:] if len(times) > 1 else times
+    s_epoch = sum(later) / len(later)
+    n_train = int(meta["n_train"])
+    return {
+        "n_train": n_train,
+        "n_params": int(meta["n_params"]),
+        "epoch_s": times,
+        "s_per_epoch": s_epoch,
+        "s_per_epoch_includes_compile": len(times) == 1,
+        "samples_per_s": n_train / s_epoch,
+        "steps_per_epoch": int(meta["steps_per_epoch"]),
+    }
+
+
+def _config_name(arch: dict) -> str | None:
+    """The name in ``train/train_mvae.py``'s CONFIGS of the architecture ``arch`` (as
+    ``meta.json`` stores it), or None for another one."""
+    sys.path.insert(0, str(ROOT / "train"))
+    import train_mvae
+
+    for name, (cfg, _) in train_mvae.CONFIGS.items():
+        if {k: list(v) if isinstance(v, tuple) else v for k, v in cfg._asdict().items()} == arch:
+            return name
+    return None
 
 
 def from_meta(meta: dict, command: str) -> dict:
@@ -94,25 +114,17 @@ def from_meta(meta: dict, command: str) -> dict:
     training itself is the measurement."""
     ends = [float(t) for t in meta["epoch_end_s_this_run"]]
     times = [ends[0]] + [b - a for a, b in zip(ends, ends[1:], strict=False)]
-    later = times[1:] if len(times) > 1 else times
-    s_epoch = sum(later) / len(later)
-    n_train = int(meta["n_train"])
+    device = str(meta.get("device", ""))
     return {
-        "platform": "gpu" if "NVIDIA" in str(meta.get("device", "")) else "cpu",
-        "device_kind": meta.get("device"),
+        "platform": "cpu" if device.lower() == "cpu" else "gpu",
+        "device_kind": device,
         "data": {"n": meta["dataset"]["n"], "image_path": meta["dataset"]["image_path"]},
-        "config": "full",
+        "config": _config_name(meta["config"]),
         "n_samples": int(meta["dataset"]["n"]),
-        "n_train": n_train,
         "batch": int(meta["train"]["batch"]),
         "epochs": len(times),
-        "n_params": int(meta["n_params"]),
         "train_wall_s": float(meta["train_wall_s"]),
-        "epoch_s": times,
-        "s_per_epoch": s_epoch,
-        "s_per_epoch_includes_compile": len(times) == 1,
-        "samples_per_s": n_train / s_epoch,
-        "steps_per_epoch": int(meta["steps_per_epoch"]),
+        **_epoch_figures(times, meta),
         "eval_last": meta["history"][-1]["eval"]["both"],
         "command": command,
     }

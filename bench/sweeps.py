@@ -114,6 +114,7 @@ def gain_search_time(
     values = ss.from_unit(space, ss.points(space, method, n_points, 0))
     names = [d.name for d in space]
     first = []
+    done = [0]  # trials finished so far
 
     from bench.common import save_partial
 
@@ -124,6 +125,7 @@ def gain_search_time(
         p = ss.to_params(space, pb.base_params, values[ids], broadcast=False)
         res = sweep.evaluate(pb, ids, params=p, batch_to=chunk, batched_fields=names)
         first.append(time.perf_counter() - t)
+        done[0] += len(ids)
         print(
             f"gain search: chunk {len(first)} of {len(ids)} trials in {first[-1]:.1f} s", flush=True
         )
@@ -131,7 +133,7 @@ def gain_search_time(
         save_partial(
             "gain_search",
             {"n_points": n_points, "chunk": chunk, "n_steps": pb.timing.n_steps,
-             "chunk_s": first, "trials_done": len(first) * chunk,
+             "chunk_s": first, "trials_done": done[0],
              "elapsed_s": time.perf_counter() - t_start},
         )  # fmt: skip
         return {**{d.column: values[ids, j] for j, d in enumerate(space)}, **res}
