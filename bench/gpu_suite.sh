@@ -28,6 +28,7 @@ nvidia-smi -L
 python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 pack() { tar czf "$out/results-$part.tgz" -C "$r" .; }
 run() { local t=$1; shift; echo "== $* ($(date +%T))"; timeout "$t" python3 -m bench --out "$r" --only "$@" 2>&1 | grep -v "^  "; pack; }
+[ "$part" = c ] && : "${SEARCH_S:=300}"  # part c leaves time for its closed loop
 case $part in
 a)  # single-arm latencies (every controller), MPC plans, MAIC-VAE step and camera
   run 240 step_latency
@@ -40,7 +41,7 @@ b)  # batched plant and closed loop (AIC, MAIC-GP, MAIC-VAE with in-loop images)
   ;;
 c|search)  # the 10,000-point search of the full vanilla protocol (SEARCH_CHUNK arms a chunk)
   echo "== 10k search ($(date +%T))"
-  timeout "${SEARCH_S:-400}" python3 - "$r" "${SEARCH_CHUNK:-2500}" <<'PY'
+  timeout "${SEARCH_S:-570}" python3 - "$r" "${SEARCH_CHUNK:-5000}" <<'PY'
 import json, sys, maic_jax
 from maic_jax import precision
 precision.configure()

@@ -1,9 +1,10 @@
 """Wall time of the paper table: every available controller x 5 experiments x 80 s.
 
 ``quick`` runs the ``--quick`` protocol (goals held 5 s) instead of the full 80 s one.
-Rollouts are traced and compiled two at a time in background threads, overlapping the runs
-(:func:`maic_jax.experiments.run_table`); ``per_controller_s`` is each controller's own
-tracing + compile + run time, so these add up to more than ``table_wall_s``.
+Rollouts are built (traced, compiled) and run two at a time in background threads, the
+image controllers first (:func:`maic_jax.experiments.run_table`); ``per_controller_s`` is
+each controller's own tracing + compile + run time, so these add up to more than
+``table_wall_s``.
 """
 
 from __future__ import annotations
@@ -26,5 +27,5 @@ def run(quick: bool = False) -> dict:
         "protocol_s": 20.0 if quick else 80.0,
         "table_wall_s": wall,
         "per_controller_s": table.seconds,
-        "compile_workers": 2,
+        "workers": 2,
     }

@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from typing import Any, NamedTuple
 
 import jax
@@ -153,15 +153,18 @@ def run_table(
     params: Mapping[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
     overrides: Mapping[str, Any] | None = None,
-    compile_workers: int = 2,
+    workers: int = 2,
 ) -> TableResult:
     """Every controller on every scenario (metrics aggregated over ``n_arms`` seeded arms).
 
     ``overrides``: Scenario fields replaced in every scenario (e.g. a single held goal).
-    ``compile_workers``: rollouts traced and compiled at once in background threads (1: one
-    at a time, still ahead of the runs). ``seconds`` per controller sums its tracing,
-    compiles and runs, so with overlapping builds they add up to more than the wall time.
+    ``workers``: rollouts built (traced, compiled) and run at once in background threads;
+    1 runs them one after the other. The results do not depend on it. ``seconds`` per
+    controller sums its tracing, compiles and runs, so with overlapping jobs they add up to
+    more than the wall time.
     """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     scs = [scen.get(s, **(overrides or {})) for s in scenario_names]
     if quick:
         scs = [scen.quick(s) for s in scs]
@@ -171,10 +174,11 @@ def run_table(
     curves: dict = {s.name: {} for s in scs}
     seconds: dict = {}
     strips: dict = {s.name: {} for s in scs}
-    # Trace and compile every (controller, group) rollout on a small thread pool while the
-    # main thread runs each as soon as it is ready: tracing (~10 s) and XLA compiles (tens
-    # of seconds per rollout on a CPU, one thread each) overlap with each other and with the
-    # runs before them (docs/performance.md, "the full table").
+    # Each (controller, group) rollout is traced, compiled and run as one job on a small
+    # thread pool. Tracing holds the GIL but XLA's compiles and runs release it, so on two
+    # cores two jobs overlap well. Jobs start longest first (controllers that render images,
+    # then bigger groups), so the long MAIC-VAE runs do not come last and leave a core idle
+    # (docs/performance.md, "the full table", attempt 14).
     jobs = []
     for ctrl in ctrls:
         p = (params or {}).get(ctrl.name)
@@ -185,31 +189,38 @@ def run_table(
         seconds[ctrl.name] = 0.0
         jobs += [(ctrl, p, group) for group in _group(scs)]
 
-    def build(ctrl, p, group):
+    def job(ctrl, p, group):
         t0 = time.perf_counter()
         prep = prepare_group(ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s)
-        return prep, prep.lowered.compile(), time.perf_counter() - t0
+        out = finish_group(prep, prep.lowered.compile())
+        return prep, out, time.perf_counter() - t0
 
-    pool = ThreadPoolExecutor(max_workers=max(1, compile_workers))
+    def cost(i):  # a rank, not a time: image controllers first, then more scenarios first
+        ctrl, _, group = jobs[i]
+        return ("image" not in ctrl.senses, -len(group), i)
+
+    pool = ThreadPoolExecutor(max_workers=workers)
     try:
-        futures = [pool.submit(build, *job) for job in jobs]
-        for (ctrl, _, group), fut in zip(jobs, futures, strict=True):
+        futures = {pool.submit(job, *jobs[i]): i for i in sorted(range(len(jobs)), key=cost)}
+        done = {}
+        for fut in as_completed(futures):  # progress as jobs finish
+            i = futures[fut]
+            done[i] = fut.result()
             if progress:
+                ctrl, _, group = jobs[i]
                 progress(f"{ctrl.name}: {', '.join(s.name for s in group)}")
-            prep, compiled, build_s = fut.result()
-            t0 = time.perf_counter()
-            out = finish_group(prep, compiled)
-            # a controller's own work: tracing and compiles (in the pool), and its runs
-            seconds[ctrl.name] += build_s + time.perf_counter() - t0
-            for sc in prep.scenarios:
-                per_arm, logs, strip = out[sc.name]
-                results[ctrl.name][sc.name] = metrics.aggregate(per_arm)
-                rows += metrics.per_arm_rows(ctrl.name, sc.name, per_arm)
-                curves[sc.name][ctrl.name] = plots.mean_abs_goal_error(logs, sc.goals_array)
-                if strip is not None:
-                    strips[sc.name][ctrl.name] = strip
-    finally:  # on an error, builds not yet started are dropped
+    finally:  # on an error, jobs not yet started are dropped
         pool.shutdown(wait=False, cancel_futures=True)
+    for i, (ctrl, _, _) in enumerate(jobs):  # assembled in the order asked for
+        prep, out, job_s = done[i]
+        seconds[ctrl.name] += job_s
+        for sc in prep.scenarios:
+            per_arm, logs, strip = out[sc.name]
+            results[ctrl.name][sc.name] = metrics.aggregate(per_arm)
+            rows += metrics.per_arm_rows(ctrl.name, sc.name, per_arm)
+            curves[sc.name][ctrl.name] = plots.mean_abs_goal_error(logs, sc.goals_array)
+            if strip is not None:
+                strips[sc.name][ctrl.name] = strip
     # keep the scenario order asked for
     results = {c: {s.name: results[c][s.name] for s in scs} for c in results}
     strips = {s: v for s, v in strips.items() if v}

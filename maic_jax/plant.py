@@ -36,6 +36,7 @@ from maic_jax.types import Obs
 
 #: A joint this far past its range (rad) marks the arm as over its limits.
 LIMIT_TOLERANCE = 0.02
+STOP_MARGIN = 0.01  # rad inside the joint range where step(stop_failed=True) holds an arm
 
 
 class Disturbance(NamedTuple):
@@ -203,9 +204,22 @@ def push_force(dist: Disturbance, t: Array, nbody: int, dtype) -> Array:
 
 
 def step(
-    plant: Plant, model: mjx.Model, dist: Disturbance, state: PlantState, tau_cmd: Array
+    plant: Plant,
+    model: mjx.Model,
+    dist: Disturbance,
+    state: PlantState,
+    tau_cmd: Array,
+    stop_failed: bool = False,
 ) -> PlantState:
-    """Advance one tick under commanded torque ``tau_cmd`` (7,) Nm (on top of gravity)."""
+    """Advance one tick under commanded torque ``tau_cmd`` (7,) Nm (on top of gravity).
+
+    ``stop_failed`` (static): an arm already flagged ``over_limit`` or ``diverged`` is held
+    at rest, its joints just inside their range, with no torque and no external force, as
+    the Franka's reflex stops a robot that leaves its joint range. Its flags stay set. A
+    batch's constraint solve iterates until every arm has converged, so one arm slamming
+    into its limits made a whole 64-arm gain search 1.8x slower (docs/sweeps.md); the
+    sweeps stop failed arms, the table and plots keep simulating them.
+    """
     data = state.data
     dtype = data.qpos.dtype
     n = panda.N_JOINTS
@@ -222,15 +236,31 @@ def step(
     qfrc = qfrc.at[:n].set(-dist.friction * friction_torque(data.qvel[:n]))
     band_xfrc, _ = band_force(plant, dist, data)
     xfrc = band_xfrc + push_force(dist, t, data.xfrc_applied.shape[0], dtype)
+    if stop_failed:
+        stopped = state.over_limit | state.diverged
+        lo = jnp.asarray(panda.Q_MIN, dtype) + STOP_MARGIN
+        hi = jnp.asarray(panda.Q_MAX, dtype) - STOP_MARGIN
+        held = jnp.zeros_like(data.qpos).at[:n].set(jnp.clip(data.qpos[:n], lo, hi))
+        data = data.replace(
+            qpos=jnp.where(stopped, held, data.qpos),
+            qvel=jnp.where(stopped, 0.0, data.qvel),
+        )
+        tau = jnp.where(stopped, 0.0, tau)
+        qfrc = jnp.where(stopped, 0.0, qfrc)
+        xfrc = jnp.where(stopped, 0.0, xfrc)
     data = data.replace(ctrl=tau, qfrc_applied=qfrc, xfrc_applied=xfrc)
     new = mjx.step(model, data)
 
     ok = jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
+    if stop_failed:  # the stopped arm stays where it was held
+        ok = ok & ~stopped
     # Never carry a non-finite state forward: hold the last finite one and flag it.
     # (Only the integrated state; the derived fields are recomputed next tick.)
     new = new.replace(
         qpos=jnp.where(ok, new.qpos, data.qpos), qvel=jnp.where(ok, new.qvel, data.qvel)
     )
+    if stop_failed:
+        ok = ok | stopped  # holding is not diverging
     q = new.qpos[:n]
     tol = LIMIT_TOLERANCE
     over = jnp.any(q < panda.Q_MIN - tol) | jnp.any(q > panda.Q_MAX + tol)

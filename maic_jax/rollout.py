@@ -154,12 +154,14 @@ def simulate(
     camera: Callable | None = None,
     log: bool = True,
     carry: Carry | None = None,
+    stop_failed: bool = False,
 ):
     """Run one arm through the protocol. Returns (final Carry, logs or None).
 
     ``logs`` (one row per log tick): ``t`` (), ``q`` (7,), ``tau`` (7,), ``goal`` () index,
     plus the controller's readout entries of rank <= 1. ``carry``: the initial Carry
-    (default :func:`initial_carry`).
+    (default :func:`initial_carry`). ``stop_failed``: hold an arm at rest once it has
+    failed (:func:`maic_jax.plant.step`).
     """
     dtype = model.opt.timestep.dtype
     senses = controller.senses
@@ -194,7 +196,7 @@ def simulate(
         q_true, _ = plant_lib.true_state(ps)
         acc = dict(c.acc)
         acc["goal"] = _accumulate(acc["goal"], q_true - goal.q, mask, True)
-        ps = plant_lib.step(plant, model, dist, ps, tau)
+        ps = plant_lib.step(plant, model, dist, ps, tau, stop_failed)
         # The next tick's readings, made here and carried across the loop boundary: made at
         # their point of use, XLA:CPU fused the sensor-noise draw (an erf_inv polynomial)
         # into the controller's wide fusions (MAIC-GP's 500-point kernel) and recomputed it
@@ -313,12 +315,15 @@ def make_runner(
     model_in_axes=None,
     camera: Callable | None = None,
     log: bool = True,
+    stop_failed: bool = False,
 ):
     """A jitted batched rollout ``(params, dists, keys, model, goals, q0) -> Result``.
 
     ``dists`` and ``keys`` carry the arm axis (0); ``params`` and ``model`` are shared
     unless their ``in_axes`` say otherwise (a gain sweep: ``params_in_axes=0``; domain
-    randomisation: ``model_in_axes=scenarios.model_in_axes(model)``).
+    randomisation: ``model_in_axes=scenarios.model_in_axes(model)``). ``stop_failed``:
+    failed arms are held at rest (:func:`maic_jax.plant.step`), for sweeps that discard
+    them.
     """
 
     def init(params, dist, key, model, goals, q0):
@@ -326,7 +331,19 @@ def make_runner(
 
     def one(params, dist, key, model, goals, q0, carry):
         carry, logs = simulate(
-            plant, controller, tm, params, dist, key, model, goals, q0, camera, log, carry
+            plant,
+            controller,
+            tm,
+            params,
+            dist,
+            key,
+            model,
+            goals,
+            q0,
+            camera,
+            log,
+            carry,
+            stop_failed,
         )
         ps = carry.plant
         flags = {

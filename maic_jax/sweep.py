@@ -262,6 +262,9 @@ def runner_for(problem: Problem, params_axes: Any, model_batched: bool) -> Calla
             params_in_axes=params_axes,
             model_in_axes=mc_model_in_axes(problem.plant.model) if model_batched else None,
             log=False,
+            # failed arms are excluded from every statistic: holding them at rest keeps
+            # them from slowing the batch's constraint solves (plant.step)
+            stop_failed=True,
         )
     return _RUNNERS[key]
 

@@ -19,7 +19,9 @@ S = mvae.TINY.image_size
 
 @pytest.fixture(scope="module")
 def model():
-    """A tiny MVAE with random weights (the laws hold for any decoder)."""
+    """A tiny MVAE with random weights (the laws hold for any decoder), decoding images in
+    float64 so that the laws are checked to float64 rounding (float32 decoding is tested
+    against it in test_float32_image_decoder_agrees_with_float64)."""
     rng = np.random.default_rng(1)
     stats = mvae.Stats(
         q_mean=jnp.asarray(panda.HOME, jnp.float32),
@@ -27,7 +29,7 @@ def model():
         image_var=jnp.asarray(rng.uniform(0.0, 0.2, (S, S)), jnp.float32),
         image_mean=jnp.asarray(rng.uniform(0.0, 0.5, (S, S)), jnp.float32),
     )
-    return mvae.init(mvae.TINY, jax.random.PRNGKey(0), stats)
+    return mvae.init(mvae.TINY, jax.random.PRNGKey(0), stats).replace(image_dtype=None)
 
 
 def _case(model, seed, **overrides):
@@ -105,6 +107,20 @@ def test_autodiff_update_equals_the_hand_written_law(model, seed, overrides):
     np.testing.assert_allclose(new.mu_hi, mu_hi1, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(tau, tau1, rtol=1e-9, atol=1e-10)
     assert int(new.n_bad) == 0
+
+
+def test_float32_image_decoder_agrees_with_float64(model):
+    p64, s, obs, goal = _case(model, 4)
+    p32 = p64._replace(model=model.replace(image_dtype="float32"))
+    z = s.z
+    img64, img32 = mvae.decode_image(p64.model, z), mvae.decode_image(p32.model, z)
+    assert img64.dtype == img32.dtype == z.dtype  # cast back to the belief's dtype
+    assert 0 < np.max(np.abs(np.asarray(img32 - img64))) < 1e-5  # computed in float32
+    a, b = mv.slow_step(p64, s, obs, goal), mv.slow_step(p32, s, obs, goal)
+    np.testing.assert_allclose(b.drive, a.drive, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(b.image_err, a.image_err, rtol=1e-5)
+    with pytest.raises(ValueError, match="image_dtype must be one of"):
+        mvae.decode_image(model.replace(image_dtype="int8"), z)
 
 
 def test_ablation_removes_the_image_terms(model):

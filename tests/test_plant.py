@@ -122,6 +122,32 @@ def test_torque_interface_clips_rate_limits_and_rejects_nan(vanilla_plant):
     assert np.all(np.abs(applied[150] - applied[149]) <= 1.0 + 1e-9)
 
 
+def test_failed_arm_is_held_at_rest_only_when_asked(vanilla_plant):
+    plant, model = vanilla_plant, vanilla_plant.model
+    dtype = model.opt.timestep.dtype
+    dist = P.no_disturbance(dtype=dtype)
+    q0 = np.array(panda.HOME)
+    q0[6] = panda.Q_MAX[6] + 0.05  # past its range, moving, already flagged
+    st = P.init(plant, model, jnp.asarray(q0, dtype), jax.random.PRNGKey(0))
+    st = st.replace(
+        over_limit=jnp.asarray(True), data=st.data.replace(qvel=jnp.ones(plant.nv, dtype))
+    )
+    held = jax.jit(lambda s, u: P.step(plant, model, dist, s, u, stop_failed=True))
+    tau = jnp.full((7,), 5.0, dtype)
+    s1 = held(st, tau)
+    s2 = held(s1, tau)
+    q1 = np.asarray(s1.data.qpos[:7])
+    assert q1[6] == pytest.approx(panda.Q_MAX[6] - P.STOP_MARGIN)  # just inside its range
+    np.testing.assert_array_equal(q1[:6], q0[:6])
+    assert np.all(np.asarray(s1.data.qvel) == 0) and np.all(np.asarray(s1.tau) == 0)
+    np.testing.assert_array_equal(np.asarray(s2.data.qpos), np.asarray(s1.data.qpos))
+    assert bool(s2.over_limit) and not bool(s2.diverged)  # the flag stays, no divergence
+    # by default the flagged arm is simulated on: it moves and its torque ramps up
+    free = jax.jit(lambda s, u: P.step(plant, model, dist, s, u))(st, tau)
+    assert np.abs(np.asarray(free.data.qpos[:7]) - q0).max() > 1e-4
+    assert np.all(np.asarray(free.tau) > 0)
+
+
 def test_gravity_is_compensated_from_the_nominal_model(vanilla_plant):
     dist = P.no_disturbance(dtype=jnp.float64)
     _, (_, qpos) = _run_plant(vanilla_plant, dist, np.zeros((500, 7)))

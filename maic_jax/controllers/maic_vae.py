@@ -116,15 +116,32 @@ class State(NamedTuple):
     image_err: Array
 
 
-def latent_gain(model: mvae.Model, qs: np.ndarray | None = None) -> float:
-    """gamma = 7 / mean trace(J_q J_q^T) over latents encoded from joint configurations."""
+@jax.jit
+def _jacobian_traces(model: mvae.Model, qs: Array) -> tuple[Array, Array]:
+    """(tr(J_v^T W J_v), tr(J_q^T J_q)) at the latent encoded from each joint configuration
+    of ``qs`` (n, 7), W = diag(1 + mask). Jitted: run op by op, the image decoder's
+    Jacobian took about 25 s on the 2-core CPU."""
+    w = 1.0 + model.stats.mask
+
+    def one(q):
+        z = mvae.encode(model, None, q)
+        jv = jax.jacfwd(lambda z_: mvae.decode_image(model, z_))(z)  # (H, W, L)
+        jq = jax.jacfwd(lambda z_: mvae.decode_joints(model, z_))(z)  # (7, L)
+        return jnp.sum(w[..., None] * jv**2), jnp.sum(jq**2)
+
+    return jax.vmap(one)(qs)
+
+
+def _goal_traces(model: mvae.Model, qs: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     qs = panda.GOALS if qs is None else np.asarray(qs)
-    tr = []
-    for q in qs:
-        z = mvae.encode(model, None, jnp.asarray(q, jnp.float32))
-        jac = jax.jacfwd(lambda z_: mvae.decode_joints(model, z_))(z)
-        tr.append(float(jnp.sum(jac**2)))
-    return float(panda.N_JOINTS / np.mean(tr))
+    tv, tq = _jacobian_traces(model, jnp.asarray(qs, jnp.float32))
+    return np.asarray(tv, np.float64), np.asarray(tq, np.float64)
+
+
+def latent_gain(model: mvae.Model, qs: np.ndarray | None = None) -> float:
+    """gamma = 7 / mean trace(J_q J_q^T) over latents encoded from joint configurations
+    (default: the paper's goals)."""
+    return float(panda.N_JOINTS / np.mean(_goal_traces(model, qs)[1]))
 
 
 def image_variance(
@@ -142,14 +159,7 @@ def image_variance(
     the training dataset"; per pixel that is the mask W (up to scale), and this fixes the
     scale, which otherwise depends on the number of pixels and on the decoder.
     """
-    w = 1.0 + model.stats.mask
-    tv, tq = [], []
-    for q in panda.GOALS:
-        z = mvae.encode(model, None, jnp.asarray(q, jnp.float32))
-        jv = jax.jacfwd(lambda z_: mvae.decode_image(model, z_))(z)  # (H, W, L)
-        jq = jax.jacfwd(lambda z_: mvae.decode_joints(model, z_))(z)
-        tv.append(float(jnp.sum(w[..., None] * jv**2)))
-        tq.append(float(jnp.sum(jq**2)))
+    tv, tq = _goal_traces(model)
     return float(k_v * np.mean(tv) * var_q / (ratio * k_q * np.mean(tq)))
 
 
@@ -345,15 +355,12 @@ def slow_step(params: Params, state: State, obs: Obs, goal: Goal) -> State:
     _check_image(params, obs.image)
     on = jnp.asarray(params.use_image) > 0
     dtype = state.z.dtype
-
-    def seen():
-        drive, g = _visual_update(params, state, obs, goal)
-        return drive.astype(dtype), _image_error(obs.image, g).astype(dtype)
-
-    def unseen():  # vision switched off: no drive, the error still read out
-        return jnp.zeros_like(state.z), _image_error(obs.image, _g_v(params, state.z)).astype(dtype)
-
-    drive, err = jax.lax.cond(on, seen, unseen)
+    # The error needs g_v(z) whether vision is on or off, and the drive's VJP reuses that
+    # decode, so both are computed and the switch is a select: with a lax.cond here the
+    # update took 0.61 ms on an H100 instead of 0.54 (docs/performance.md, attempt 15).
+    drive, g = _visual_update(params, state, obs, goal)
+    drive = jnp.where(on, drive, 0.0).astype(dtype)
+    err = _image_error(obs.image, g).astype(dtype)
     ok = jnp.all(jnp.isfinite(drive))
     return state._replace(drive=jnp.where(ok, drive, 0.0), n_bad=state.n_bad + (~ok), image_err=err)
 

@@ -122,11 +122,12 @@ _PHASES = ((0, (1, 0)), (1, (0, 1)))
 
 #: How :func:`upsample_conv` computes the transposed conv: ``"subpixel"`` (four 2x2 convs),
 #: ``"dilated"`` (``lax.conv_transpose``, as flax's ConvTranspose) or ``"auto"``: sub-pixel
-#: on a CPU, dilated on other backends. On the H100 the visual update was 0.88 ms with the
-#: dilated form (and two decoder passes) but 1.28 ms with the sub-pixel one (and one pass):
-#: the four small convs and the interleave cost more kernel launches than they save
-#: (``docs/performance.md``, attempt 12).
+#: on a CPU, dilated on other backends. On the H100 the visual update took 0.53 ms with the
+#: dilated form and 0.86 ms with the sub-pixel one in the same run: the four small convs
+#: and the interleave cost more kernel launches than they save; on the 2-core CPU the
+#: sub-pixel form is the faster (``docs/performance.md``, attempts 6 and 12).
 UPCONV_METHODS = ("auto", "subpixel", "dilated")
+IMAGE_DTYPES = ("float32", "float64", None)  # Model.image_dtype; None: follow z
 
 
 def upsample_conv(
@@ -278,15 +279,23 @@ class Model:
     """A trained (or freshly initialised) MVAE: static config + params + data stats.
 
     A pytree whose leaves are the params and the stats (``cfg`` is static), so it can sit
-    inside a controller's params and cross ``jit``. ``upconv`` (static): how the image
-    decoder computes its transposed convs (:data:`UPCONV_METHODS`; the same function and
-    parameters either way).
+    inside a controller's params and cross ``jit``. Static fields, set with
+    ``model.replace(...)``:
+
+    - ``upconv``: how the image decoder computes its transposed convs
+      (:data:`UPCONV_METHODS`; the same function and parameters either way);
+    - ``image_dtype``: the float dtype g_v computes in (:data:`IMAGE_DTYPES`), its input cast
+      to it and its image cast back to z's dtype; ``None``: z's dtype. The default,
+      float32, is the precision the weights were trained in. Under x64 on a CPU it makes
+      the camera-rate update 1.5x faster than float64 (docs/performance.md, attempt 16);
+      the image differs from a float64 decode by about 1e-7.
     """
 
     cfg: Config = struct.field(pytree_node=False)
     params: dict
     stats: Stats
     upconv: str = struct.field(pytree_node=False, default="auto")
+    image_dtype: str | None = struct.field(pytree_node=False, default="float32")
 
     @property
     def net(self) -> MVAE:
@@ -318,10 +327,17 @@ def _cast(tree, dtype):
 
 
 def decode_image(model: Model, z: Float[Array, " latent"]) -> Float[Array, "H W"]:
-    """g_v(z) for one latent: (H, W) grey in [0, 1] (dtype follows ``z``)."""
-    params = _cast(model.params, z.dtype)
-    off = model.stats.offset.astype(z.dtype)
-    return model.net.apply({"params": params}, z[None], off, method=MVAE.decode_image)[0]
+    """g_v(z) for one latent: (H, W) grey in [0, 1], of ``z``'s dtype, computed in
+    ``model.image_dtype`` (see :class:`Model`)."""
+    if model.image_dtype not in IMAGE_DTYPES:
+        raise ValueError(
+            f"mvae: image_dtype must be one of {IMAGE_DTYPES}, got {model.image_dtype!r}"
+        )
+    dt = z.dtype if model.image_dtype is None else jnp.dtype(model.image_dtype)
+    params = _cast(model.params, dt)
+    off = model.stats.offset.astype(dt)
+    img = model.net.apply({"params": params}, z[None].astype(dt), off, method=MVAE.decode_image)
+    return img[0].astype(z.dtype)
 
 
 def decode_joints(model: Model, z: Float[Array, " latent"]) -> Float[Array, "7"]:
@@ -503,7 +519,10 @@ def load_model(path: str | Path, image_size: int | None = None, latent: int | No
             "for: a belief of another size cannot use these decoders"
         )
     cfg = Config.from_json(meta["config"])
-    target = init(cfg, jax.random.PRNGKey(0), Stats(*(jnp.zeros(()),) * 4)).params
+    # the params' structure only: eval_shape, as running flax's init op by op took ~20 s
+    target = jax.eval_shape(
+        lambda: init(cfg, jax.random.PRNGKey(0), Stats(*(jnp.zeros(()),) * 4)).params
+    )
     raw = serialization.msgpack_restore((path / MODEL_FILE).read_bytes())
     params = serialization.from_state_dict(target, raw["params"])
     params = jax.tree.map(jnp.asarray, params)
