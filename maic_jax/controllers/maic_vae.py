@@ -119,8 +119,8 @@ class State(NamedTuple):
 @jax.jit
 def _jacobian_traces(model: mvae.Model, qs: Array) -> tuple[Array, Array]:
     """(tr(J_v^T W J_v), tr(J_q^T J_q)) at the latent encoded from each joint configuration
-    of ``qs`` (n, 7), W = diag(1 + mask). Jitted: run op by op, the image decoder's
-    Jacobian took about 25 s on the 2-core CPU."""
+    of ``qs`` (n, 7), W = diag(1 + mask). One compiled call for all of ``qs`` (it ran op
+    by op, once per configuration, before; 2.0 s now with its compile on the 2-core CPU)."""
     w = 1.0 + model.stats.mask
 
     def one(q):
