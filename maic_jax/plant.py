@@ -236,8 +236,8 @@ def step(
     qfrc = qfrc.at[:n].set(-dist.friction * friction_torque(data.qvel[:n]))
     band_xfrc, _ = band_force(plant, dist, data)
     xfrc = band_xfrc + push_force(dist, t, data.xfrc_applied.shape[0], dtype)
+    stopped = (state.over_limit | state.diverged) if stop_failed else jnp.zeros((), bool)
     if stop_failed:
-        stopped = state.over_limit | state.diverged
         lo = jnp.asarray(panda.Q_MIN, dtype) + STOP_MARGIN
         hi = jnp.asarray(panda.Q_MAX, dtype) - STOP_MARGIN
         held = jnp.zeros_like(data.qpos).at[:n].set(jnp.clip(data.qpos[:n], lo, hi))
@@ -252,15 +252,15 @@ def step(
     new = mjx.step(model, data)
 
     ok = jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel))
-    if stop_failed:  # the stopped arm stays where it was held
-        ok = ok & ~stopped
-    # Never carry a non-finite state forward: hold the last finite one and flag it.
+    # Never carry a non-finite state forward: hold the last finite one and flag it; a
+    # stopped arm stays where it was held, and holding it is not diverging.
     # (Only the integrated state; the derived fields are recomputed next tick.)
+    advance = ok & ~stopped
     new = new.replace(
-        qpos=jnp.where(ok, new.qpos, data.qpos), qvel=jnp.where(ok, new.qvel, data.qvel)
+        qpos=jnp.where(advance, new.qpos, data.qpos),
+        qvel=jnp.where(advance, new.qvel, data.qvel),
     )
-    if stop_failed:
-        ok = ok | stopped  # holding is not diverging
+    diverged = ~(ok | stopped)
     q = new.qpos[:n]
     tol = LIMIT_TOLERANCE
     over = jnp.any(q < panda.Q_MIN - tol) | jnp.any(q > panda.Q_MAX + tol)
@@ -271,7 +271,7 @@ def step(
         key=state.key,
         n_bad_torque=state.n_bad_torque + (~finite).astype(jnp.int32),
         over_limit=state.over_limit | over,
-        diverged=state.diverged | ~ok,
+        diverged=state.diverged | diverged,
     )
 
 
