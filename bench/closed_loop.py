@@ -20,10 +20,20 @@ from maic_jax import controllers as registry
 from maic_jax import experiments, panda, rollout
 from maic_jax import scenarios as scen
 
+#: The two plants measured: ``table``, the arm's joint limits as constraints (the paper
+#: table's plant); ``sweep``, the sweeps' plant, where leaving a joint range fails an arm
+#: and holds it (``plant.make_plant(limit_constraint=False)``, ``stop_failed=True``).
+PLANTS = ("table", "sweep")
 
-def numpy_aic_baseline(n_steps: int) -> float:
-    """Arm-steps/s of C MuJoCo + numpy AIC (var q 1, dq 1, mu 5, mu' 10, k_mu 11.67, k_a 200)."""
-    m = panda.mj_model()
+
+def numpy_aic_baseline(n_steps: int, plant: str = "table") -> float:
+    """Arm-steps/s of C MuJoCo + numpy AIC (var q 1, dq 1, mu 5, mu' 10, k_mu 11.67, k_a 200),
+    on the C model of ``plant`` (the same limit rows as the MJX plant it is compared with)."""
+    m = (
+        panda.mj_model()
+        if plant == "table"
+        else scen.build_plant(scen.get("vanilla"), False).mj_model
+    )
     d = mujoco.MjData(m)
     d.qpos[:] = panda.HOME
     pq, pdq, pmu, pdmu, k_mu, k_a, dt = 1.0, 1.0, 0.2, 0.1, 11.67, 200.0, 1e-3
@@ -46,11 +56,13 @@ def numpy_aic_baseline(n_steps: int) -> float:
     return n_steps / (time.perf_counter() - t)
 
 
-def prepare(name: str, batch: int, n_steps: int):
-    """The lowered batched rollout of ``name`` at ``batch`` arms and its arguments."""
+def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
+    """The lowered batched rollout of ``name`` at ``batch`` arms on ``plant_kind`` (one of
+    :data:`PLANTS`) and its arguments."""
     ctrl = registry.get(name)
     sc = scen.get("vanilla")
-    plant = scen.build_plant(sc)
+    sweep_plant = plant_kind == "sweep"
+    plant = scen.build_plant(sc, limit_constraint=not sweep_plant)
     dtype = plant.model.opt.timestep.dtype
     camera = experiments._camera_for(ctrl, plant)
     tm = rollout.timing(sc, plant.dt, n_steps * plant.dt, block=ctrl.slow_every)
@@ -58,12 +70,14 @@ def prepare(name: str, batch: int, n_steps: int):
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys)
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
-    runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False)
+    runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant)
     args = (params, dists, keys, plant.model, goals, jnp.asarray(sc.start, dtype))
     return runner.lower(*args), args, tm.n_steps
 
 
-def measure(name: str, batch: int, compiled, args, n_steps: int, compile_s: float) -> dict:
+def measure(
+    name: str, batch: int, compiled, args, n_steps: int, compile_s: float, plant: str = "table"
+) -> dict:
     """First call (warm-up) then one timed call of a compiled rollout."""
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args).acc)
@@ -72,7 +86,8 @@ def measure(name: str, batch: int, compiled, args, n_steps: int, compile_s: floa
     res = jax.block_until_ready(compiled(*args).acc)
     dt = time.perf_counter() - t0
     ok = bool(np.all(np.isfinite(np.asarray(res["goal"]["sq"]))))
-    return {"controller": name, "batch": batch, "arm_steps_per_s": batch * n_steps / dt,
+    return {"controller": name, "plant": plant, "batch": batch,
+            "arm_steps_per_s": batch * n_steps / dt,
             "compile_s": compile_s, "first_run_s": first_s, "finite": ok}  # fmt: skip
 
 
@@ -99,13 +114,20 @@ def _compile_all(lowered: dict) -> dict:
         return {k: f.result() for k, f in futs.items()}
 
 
-def run(quick: bool = False, controllers=None, batches=None) -> dict:
-    """``controllers`` / ``batches`` default to ``$BENCH_CONTROLLERS`` / ``$BENCH_BATCHES``
-    (comma lists, for time-boxed device calls) or AIC, MAIC-GP, MAIC-VAE at the sizes below."""
+def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dict:
+    """``controllers`` / ``batches`` / ``plants`` default to ``$BENCH_CONTROLLERS`` /
+    ``$BENCH_BATCHES`` / ``$BENCH_PLANTS`` (comma lists, for time-boxed device calls) or AIC,
+    MAIC-GP, MAIC-VAE at the sizes below, on the table's plant. Each row's ratio is against
+    the baseline on the same plant's C model, measured in the same run."""
     import os
 
     gpu = jax.default_backend() != "cpu"
     env_c, env_b = os.environ.get("BENCH_CONTROLLERS"), os.environ.get("BENCH_BATCHES")
+    if plants is None:
+        plants = os.environ.get("BENCH_PLANTS", "table").split(",")
+    bad = [p for p in plants if p not in PLANTS]
+    if bad:
+        raise ValueError(f"unknown plant(s) {bad}; choose from {PLANTS}")
     if controllers is None:
         controllers = env_c.split(",") if env_c else ("aic", "maic-gp", "maic-vae")
     if batches is None and env_b:
@@ -113,7 +135,7 @@ def run(quick: bool = False, controllers=None, batches=None) -> dict:
     if batches is None:
         batches = [1, 8] if quick else ([1, 8192, 131072] if gpu else [1, 16, 128])
     n_steps = 200 if quick else 1000
-    base = numpy_aic_baseline(2000 if quick else 10000)
+    bases = {p: numpy_aic_baseline(2000 if quick else 10000, p) for p in plants}
     rows, errors = [], {}
     present = registry.names()
     cases = []
@@ -125,33 +147,44 @@ def run(quick: bool = False, controllers=None, batches=None) -> dict:
             # images cost far more than the plant: cap the image batch on CPU
             if name == "maic-vae" and b > (1024 if gpu else 16):
                 continue
-            cases.append((name, b))
+            cases += [(name, b, p) for p in plants]
     lowered, args, steps = {}, {}, {}
     for case in cases:
         try:
-            lowered[case], args[case], steps[case] = prepare(*case, n_steps)
+            lowered[case], args[case], steps[case] = prepare(case[0], case[1], n_steps, case[2])
         except Exception as e:  # a missing model
-            errors[f"{case[0]}@{case[1]}"] = f"{type(e).__name__}: {str(e)[:200]}"
+            errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
     # CPU: compile one at a time, just before use (the 2 cores are the measurement)
     compiled = _compile_all(lowered) if gpu else {}
     failed = set()
     for case in lowered:
-        name, b = case
-        if name in failed:  # out of memory at a smaller size: larger ones fail too
+        name, b, p = case
+        if (name, p) in failed:  # out of memory at a smaller size: larger ones fail too
             continue
         comp, c_s = compiled[case] if gpu else _compile(lowered[case])
         try:
             if isinstance(comp, Exception):
                 raise comp
-            r = measure(name, b, comp, args.pop(case), steps[case], c_s)
+            r = measure(name, b, comp, args.pop(case), steps[case], c_s, p)
         except Exception as e:  # out of memory at the top batch sizes
-            errors[f"{name}@{b}"] = f"{type(e).__name__}: {str(e)[:200]}"
-            failed.add(name)
+            errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
+            failed.add((name, p))
             continue
         r["compile_parallel"] = gpu
-        r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / base
+        r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]
         rows.append(r)
-        save_partial("closed_loop", {"throughput": rows, "errors": errors,
-                     "baseline_c_mujoco_numpy_aic_steps_per_s": base})  # fmt: skip
-    return {"throughput": rows, "baseline_c_mujoco_numpy_aic_steps_per_s": base,
-            "errors": errors, "n_steps": n_steps}  # fmt: skip
+        save_partial("closed_loop", _result(rows, bases, errors, n_steps))
+    return _result(rows, bases, errors, n_steps)
+
+
+def _case_name(case: tuple) -> str:
+    name, b, p = case
+    return f"{name}@{b}" + ("" if p == "table" else f"@{p}")
+
+
+def _result(rows: list, bases: dict, errors: dict, n_steps: int) -> dict:
+    out = {"throughput": rows, "errors": errors, "n_steps": n_steps}
+    if "table" in bases:  # the key earlier results used
+        out["baseline_c_mujoco_numpy_aic_steps_per_s"] = bases["table"]
+    out["baseline_c_mujoco_numpy_aic_steps_per_s_by_plant"] = bases
+    return out

@@ -7,7 +7,7 @@
 #                                        batched closed loop (AIC, MAIC-GP, MAIC-VAE)
 #   bash bench/gpu_suite.sh OUT search   the gain search alone (SEARCH_S box, SEARCH_CHUNK arms)
 #   bash bench/gpu_suite.sh OUT vaeloop  batched closed loop of MAIC-VAE with in-loop images
-#   bash bench/gpu_suite.sh OUT big      plant + AIC at 131,072 to 524,288 arms
+#   bash bench/gpu_suite.sh OUT big      plant + AIC at 131,072 and 262,144 arms, both plants
 #   bash bench/gpu_suite.sh OUT sweeps   trials/s against batch size
 #   bash bench/gpu_suite.sh OUT mvae     50k image set with the in-loop camera, full MVAE, bench/vae
 # Device command: python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir
@@ -60,10 +60,11 @@ c)  # then the batched closed loop (compiles run in parallel threads)
   run "${CLOSED_S:-220}" closed_loop
   ;;
 vaeloop)  # MAIC-VAE with in-loop images, batched (compiles in parallel threads)
-  BENCH_CONTROLLERS=maic-vae BENCH_BATCHES=1,256,1024 run "${CLOSED_S:-500}" closed_loop
+  BENCH_CONTROLLERS=maic-vae BENCH_BATCHES=${BENCH_BATCHES:-1,256,1024} run "${CLOSED_S:-500}" closed_loop
   ;;
-big)  # plant + AIC at the largest batches (the 1000x-baseline target)
-  BENCH_CONTROLLERS=aic BENCH_BATCHES=131072,262144,524288 run "${CLOSED_S:-500}" closed_loop
+big)  # plant + AIC at the largest batches (the 1000x-baseline target), both plants
+  BENCH_CONTROLLERS=aic BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
+    BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
   ;;
 sweeps)  # trials/s against batch size
   run "${SWEEPS_S:-150}" sweeps

@@ -83,7 +83,11 @@ def render(results_dir: Path, doc: Path) -> None:
                 parts.append(f"\n**{k}**\n\n" + _table(v) + "\n")
                 if all("batch" in r and "arm_steps_per_s" in r for r in v):
                     for r in v:  # one curve per dtype / controller where rows mix them
-                        tag = ":".join(str(r[c]) for c in ("dtype", "controller") if c in r)
+                        tag = ":".join(
+                            str(r[c])
+                            for c in ("dtype", "controller", "plant")
+                            if c in r and not (c == "plant" and r[c] == "table")
+                        )
                         name = f"{f.stem}:{k}" + (f":{tag}" if tag else "")
                         curves.setdefault(name, []).append((r["batch"], r["arm_steps_per_s"]))
         scalars = [

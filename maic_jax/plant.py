@@ -20,6 +20,7 @@ The band force uses body poses of the previous tick (1 ms lag, as any sensor-dri
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -121,6 +122,11 @@ class Plant:
     def nv(self) -> int:
         return int(self.mj_model.nv)
 
+    @property
+    def limit_constraint(self) -> bool:
+        """Whether the arm's joint limits are constraints of the solve (see make_plant)."""
+        return bool(self.mj_model.jnt_limited[: panda.N_JOINTS].all())
+
 
 #: Band attachment points: on link1 (outside the column, shoulder height) and on the
 #: link7 axis; the paper's band links the first link to the last one.
@@ -128,11 +134,25 @@ BAND_POINT_LINK1 = (0.0, 0.08, -0.1)
 BAND_POINT_LINK7 = (0.0, 0.0, 0.05)
 
 
-def make_plant(mj_model: mujoco.MjModel | None = None) -> Plant:
-    """Wrap a C model (default: the bundled Panda) for MJX stepping."""
+def make_plant(mj_model: mujoco.MjModel | None = None, limit_constraint: bool = True) -> Plant:
+    """Wrap a C model (default: the bundled Panda) for MJX stepping.
+
+    ``limit_constraint=False`` takes the arm's seven joint limits out of the constraint
+    solve (on a copy of ``mj_model``; a payload's own limits stay). An arm inside its range
+    moves exactly as before, since a limit row only acts once a joint is past its range; an
+    arm that leaves it is not pushed back, so it is flagged ``over_limit`` at
+    ``LIMIT_TOLERANCE`` past the range. Meant with ``step(..., stop_failed=True)``, which
+    then holds that arm, as the Franka's reflex stops a robot at its limits. Without the
+    limit rows a batch skips MuJoCo's Newton solve (1.4-1.9x faster on the CPU,
+    docs/performance.md attempt 18).
+    """
     mj_model = panda.mj_model() if mj_model is None else mj_model
     if mj_model.nu != panda.N_JOINTS:
         raise ValueError(f"plant model must have 7 actuators, has {mj_model.nu}")
+    if not limit_constraint:
+        mj_model = copy.copy(mj_model)
+        arm = [mj_model.joint(f"joint{i + 1}").id for i in range(panda.N_JOINTS)]
+        mj_model.jnt_limited[arm] = 0
     model = mjx.put_model(mj_model)
     return Plant(
         mj_model=mj_model,

@@ -173,8 +173,9 @@ def build_mj_model(sc: Scenario) -> mujoco.MjModel:
     return spec.compile()
 
 
-def build_plant(sc: Scenario) -> plant_lib.Plant:
-    return plant_lib.make_plant(build_mj_model(sc))
+def build_plant(sc: Scenario, limit_constraint: bool = True) -> plant_lib.Plant:
+    """The plant of a scenario (``limit_constraint``: see :func:`plant.make_plant`)."""
+    return plant_lib.make_plant(build_mj_model(sc), limit_constraint)
 
 
 def sample_disturbance(

@@ -186,10 +186,14 @@ _PLANTS: dict[Any, plant_lib.Plant] = {}
 
 
 def plant_for(sc: scen.Scenario) -> plant_lib.Plant:
-    """One plant per structure (the bottle or none), so compiled runners are reused."""
+    """One plant per structure (the bottle or none), so compiled runners are reused.
+
+    Its arm limits are no constraint: a trial whose arm leaves its joint range fails and
+    is held there (``stop_failed`` in :func:`runner_for`), as the Franka's reflex stops it,
+    and the batch skips the constraint solve (``plant.make_plant``)."""
     key = (sc.bottle, jax.config.jax_enable_x64)
     if key not in _PLANTS:
-        _PLANTS[key] = scen.build_plant(sc)
+        _PLANTS[key] = scen.build_plant(sc, limit_constraint=False)
     return _PLANTS[key]
 
 
@@ -263,7 +267,8 @@ def runner_for(problem: Problem, params_axes: Any, model_batched: bool) -> Calla
             model_in_axes=mc_model_in_axes(problem.plant.model) if model_batched else None,
             log=False,
             # failed arms are excluded from every statistic: holding them at rest keeps
-            # them from slowing the batch's constraint solves (plant.step)
+            # them from slowing the batch's constraint solves (plant.step) and stands in
+            # for the limit constraint plant_for leaves out
             stop_failed=True,
         )
     return _RUNNERS[key]

@@ -148,6 +148,30 @@ def test_failed_arm_is_held_at_rest_only_when_asked(vanilla_plant):
     assert np.all(np.asarray(free.tau) > 0)
 
 
+def test_without_the_limit_constraint_only_an_arm_past_its_range_moves_differently(
+    vanilla_plant,
+):
+    free = S.build_plant(S.get("vanilla"), limit_constraint=False)
+    assert vanilla_plant.limit_constraint and not free.limit_constraint
+    assert vanilla_plant.mj_model.jnt_limited.all()  # the caller's model is not changed
+    taus = np.zeros((1500, 7))
+    taus[:, 6] = 2.0  # drives joint 7 into its upper limit
+    dist = P.no_disturbance(dtype=jnp.float64)
+    _, (_, q_lim) = _run_plant(vanilla_plant, dist, taus)
+    s_free, (_, q_free) = _run_plant(free, dist, taus)
+    q_lim, q_free = np.asarray(q_lim)[:, 6], np.asarray(q_free)[:, 6]
+    inside = np.flatnonzero(q_lim < panda.Q_MAX[6])  # ticks before the limit is reached
+    assert 100 < len(inside) < len(taus)
+    np.testing.assert_array_equal(q_free[inside], q_lim[inside])  # same physics inside
+    # the limit pushes the arm back into its range (after an overshoot that flags it);
+    # without it the joint runs on past its range
+    assert abs(q_lim[-1] - panda.Q_MAX[6]) < P.LIMIT_TOLERANCE
+    assert q_free[-1] > panda.Q_MAX[6] + 0.2 and bool(s_free.over_limit)
+    # a payload's own limits (the water's travel in the bottle) stay constraints
+    bottle = S.build_plant(S.get("inertial"), limit_constraint=False)
+    assert not bottle.mj_model.jnt_limited[:7].any() and bottle.mj_model.jnt_limited[7:].all()
+
+
 def test_gravity_is_compensated_from_the_nominal_model(vanilla_plant):
     dist = P.no_disturbance(dtype=jnp.float64)
     _, (_, qpos) = _run_plant(vanilla_plant, dist, np.zeros((500, 7)))
