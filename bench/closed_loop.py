@@ -9,11 +9,13 @@ FCI emulation, one arm in a Python loop; the ratio is reported per row.
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import mjx
 
 from bench.common import save_partial
 from maic_jax import controllers as registry
@@ -56,9 +58,41 @@ def numpy_aic_baseline(n_steps: int, plant: str = "table") -> float:
     return n_steps / (time.perf_counter() - t)
 
 
+#: Pseudo-controller: bare ``mjx.step`` in a scan (no controller, torque interface, forces
+#: or readings), the floor under every closed-loop row of the same plant and batch.
+BARE = "mjx-step"
+
+
+def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table"):
+    """The lowered scan of bare ``mjx.step`` at ``batch`` arms and its arguments."""
+    plant = scen.build_plant(scen.get("vanilla"), limit_constraint=plant_kind == "table")
+    model = plant.model
+    dtype = model.opt.timestep.dtype
+
+    def run(keys, model):
+        def one(key):
+            # distinct starts: arms that did not depend on the batched input would be
+            # computed once by vmap
+            q0 = jnp.asarray(panda.HOME, dtype) + 1e-3 * jax.random.normal(key, (7,), dtype)
+            d = mjx.make_data(model).replace(qpos=q0)
+            d = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), d, None, n_steps)[0]
+            return {"goal": {"sq": d.qpos}}  # shaped like a rollout's acc for measure()
+
+        return _Acc(jax.vmap(one)(keys))
+
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    return jax.jit(run).lower(keys, model), (keys, model), n_steps
+
+
+class _Acc(NamedTuple):
+    acc: dict
+
+
 def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     """The lowered batched rollout of ``name`` at ``batch`` arms on ``plant_kind`` (one of
-    :data:`PLANTS`) and its arguments."""
+    :data:`PLANTS`) and its arguments; :data:`BARE` for the bare plant step."""
+    if name == BARE:
+        return prepare_bare(batch, n_steps, plant_kind)
     ctrl = registry.get(name)
     sc = scen.get("vanilla")
     sweep_plant = plant_kind == "sweep"
@@ -137,7 +171,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     n_steps = 200 if quick else 1000
     bases = {p: numpy_aic_baseline(2000 if quick else 10000, p) for p in plants}
     rows, errors = [], {}
-    present = registry.names()
+    present = (*registry.names(), BARE)
     cases = []
     for name in controllers:
         if name not in present:

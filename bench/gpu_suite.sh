@@ -63,7 +63,7 @@ vaeloop)  # MAIC-VAE with in-loop images, batched (compiles in parallel threads)
   BENCH_CONTROLLERS=maic-vae BENCH_BATCHES=${BENCH_BATCHES:-1,256,1024} run "${CLOSED_S:-500}" closed_loop
   ;;
 big)  # plant + AIC at the largest batches (the 1000x-baseline target), both plants
-  BENCH_CONTROLLERS=aic BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
+  BENCH_CONTROLLERS=${BENCH_CONTROLLERS:-aic} BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
     BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
   ;;
 sweeps)  # trials/s against batch size
