@@ -20,6 +20,7 @@ from mujoco import mjx
 from bench.common import save_partial
 from maic_jax import controllers as registry
 from maic_jax import experiments, panda, rollout
+from maic_jax import plant as plant_lib
 from maic_jax import scenarios as scen
 
 #: The two plants measured: ``table``, the arm's joint limits as constraints (the paper
@@ -58,30 +59,49 @@ def numpy_aic_baseline(n_steps: int, plant: str = "table") -> float:
     return n_steps / (time.perf_counter() - t)
 
 
-#: Pseudo-controller: bare ``mjx.step`` in a scan (no controller, torque interface, forces
-#: or readings), the floor under every closed-loop row of the same plant and batch.
+#: Pseudo-controllers, the floors under every closed-loop row of the same plant and batch:
+#: bare ``mjx.step`` in a scan; ``plant.step`` with zero torque (adds the torque interface,
+#: friction, band and push forces and the failed-arm checks); and that plus the readings of
+#: every tick (``plant.observe``: the noise draw). The closed loop adds the controller and
+#: the error sums.
 BARE = "mjx-step"
+PLANT_ONLY = (BARE, "plant-step", "plant-step+readings")
 
 
-def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table"):
-    """The lowered scan of bare ``mjx.step`` at ``batch`` arms and its arguments."""
-    plant = scen.build_plant(scen.get("vanilla"), limit_constraint=plant_kind == "table")
+def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str = BARE):
+    """The lowered scan of one of :data:`PLANT_ONLY` at ``batch`` arms and its arguments."""
+    sc = scen.get("vanilla")
+    plant = scen.build_plant(sc, limit_constraint=plant_kind == "table")
     model = plant.model
     dtype = model.opt.timestep.dtype
+    stop_failed = plant_kind == "sweep"
+    zero = jnp.zeros((panda.N_JOINTS,), dtype)
 
-    def run(keys, model):
-        def one(key):
+    def run(keys, dists, model):
+        def one(key, dist):
             # distinct starts: arms that did not depend on the batched input would be
             # computed once by vmap
             q0 = jnp.asarray(panda.HOME, dtype) + 1e-3 * jax.random.normal(key, (7,), dtype)
-            d = mjx.make_data(model).replace(qpos=q0)
-            d = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), d, None, n_steps)[0]
-            return {"goal": {"sq": d.qpos}}  # shaped like a rollout's acc for measure()
+            if kind == BARE:
+                d = mjx.make_data(model).replace(qpos=q0)
+                d = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), d, None, n_steps)[0]
+                return {"goal": {"sq": d.qpos}}  # shaped like a rollout's acc for measure()
 
-        return _Acc(jax.vmap(one)(keys))
+            def tick(s, _):
+                s = plant_lib.step(plant, model, dist, s, zero, stop_failed)
+                if kind == "plant-step+readings":
+                    return s, plant_lib.observe(dist, s).q.sum()
+                return s, None
+
+            s = jax.lax.scan(tick, plant_lib.init(plant, model, q0, key), None, n_steps)[0]
+            return {"goal": {"sq": s.data.qpos}}
+
+        return _Acc(jax.vmap(one)(keys, dists))
 
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    return jax.jit(run).lower(keys, model), (keys, model), n_steps
+    dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys)
+    args = (keys, dists, model)
+    return jax.jit(run).lower(*args), args, n_steps
 
 
 class _Acc(NamedTuple):
@@ -90,9 +110,9 @@ class _Acc(NamedTuple):
 
 def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     """The lowered batched rollout of ``name`` at ``batch`` arms on ``plant_kind`` (one of
-    :data:`PLANTS`) and its arguments; :data:`BARE` for the bare plant step."""
-    if name == BARE:
-        return prepare_bare(batch, n_steps, plant_kind)
+    :data:`PLANTS`) and its arguments; one of :data:`PLANT_ONLY` for a plant alone."""
+    if name in PLANT_ONLY:
+        return prepare_bare(batch, n_steps, plant_kind, name)
     ctrl = registry.get(name)
     sc = scen.get("vanilla")
     sweep_plant = plant_kind == "sweep"
@@ -171,7 +191,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     n_steps = 200 if quick else 1000
     bases = {p: numpy_aic_baseline(2000 if quick else 10000, p) for p in plants}
     rows, errors = [], {}
-    present = (*registry.names(), BARE)
+    present = (*registry.names(), *PLANT_ONLY)
     cases = []
     for name in controllers:
         if name not in present:
