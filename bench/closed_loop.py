@@ -125,7 +125,7 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys)
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
     runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant)
-    args = (params, dists, keys, plant.model, goals, jnp.asarray(sc.start, dtype))
+    args = (params, dists, keys, None, goals, jnp.asarray(sc.start, dtype))  # model folded in
     return runner.lower(*args), args, tm.n_steps
 
 

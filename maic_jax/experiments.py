@@ -114,7 +114,8 @@ def prepare_group(
     key = jnp.concatenate(keys)
     goals = rollout.make_goals(scs[0], controller.senses, dtype, camera)
     runner = rollout.make_runner(plant, controller, tm, camera=camera, log=log)
-    args = (params, dist, key, plant.model, goals, jnp.asarray(scs[0].start, dtype))
+    # model None: plant.model as constants of the compiled rollout (rollout.make_runner)
+    args = (params, dist, key, None, goals, jnp.asarray(scs[0].start, dtype))
     return PreparedGroup(
         controller, params, tuple(scs), n_arms, runner.lower(*args), args, camera, log
     )
@@ -127,7 +128,7 @@ def finish_group(prep: PreparedGroup, compiled) -> dict:
     (:func:`image_strip`) for controllers that see images and log their latent.
     """
     res = compiled(*prep.args)
-    res = jax.device_get(res._replace(final=None))
+    res = jax.device_get(res._replace(final_ctrl=None))
     strips = prep.camera is not None and prep.log and "z" in res.logs
     camera_batch = jax.jit(jax.vmap(prep.camera)) if strips else None  # compiled once per group
     out = {}

@@ -298,12 +298,14 @@ def initial_carry(
 
 class Result(NamedTuple):
     """Batched outcome: ``acc`` per-arm error sums, ``flags`` per-arm safety flags,
-    ``logs`` (arms, n_logs, ...) or None, ``final`` the final Carry."""
+    ``logs`` (arms, n_logs, ...) or None, ``final_ctrl`` the controllers' final states,
+    ``final`` the whole final Carry or None (``make_runner(keep_final=...)``)."""
 
     acc: dict
     flags: dict
     logs: dict | None
-    final: Carry
+    final_ctrl: Any
+    final: Carry | None
 
 
 def make_runner(
@@ -316,20 +318,31 @@ def make_runner(
     camera: Callable | None = None,
     log: bool = True,
     stop_failed: bool = False,
+    keep_final: bool = False,
 ):
     """A jitted batched rollout ``(params, dists, keys, model, goals, q0) -> Result``.
 
     ``dists`` and ``keys`` carry the arm axis (0); ``params`` and ``model`` are shared
     unless their ``in_axes`` say otherwise (a gain sweep: ``params_in_axes=0``; domain
-    randomisation: ``model_in_axes=scenarios.model_in_axes(model)``). ``stop_failed``:
-    failed arms are held at rest (:func:`maic_jax.plant.step`), for sweeps that discard
-    them.
+    randomisation: ``model_in_axes=scenarios.model_in_axes(model)``). ``model=None`` runs
+    ``plant.model`` as constants of the compiled program, which XLA can fold into MJX's
+    step (5-12% faster on the CPU than the model passed as an argument, probes; the
+    measured loop is ``bench/loop_overhead.py``, docs/performance.md attempt 19).
+    ``stop_failed``: failed arms are held at rest (:func:`maic_jax.plant.step`), for sweeps
+    that discard them. ``keep_final``: return the whole final Carry (the MJX data of every
+    arm) in ``Result.final``; off, XLA drops the loop's carried MJX fields that nothing reads
+    (attempt 19).
     """
 
+    def resolve(model):
+        return plant.model if model is None else model
+
     def init(params, dist, key, model, goals, q0):
+        model = resolve(model)
         return initial_carry(plant, controller, params, dist, key, model, q0, camera)
 
     def one(params, dist, key, model, goals, q0, carry):
+        model = resolve(model)
         carry, logs = simulate(
             plant,
             controller,
@@ -351,7 +364,8 @@ def make_runner(
             "over_limit": ps.over_limit,
             "diverged": ps.diverged,
         }
-        return Result(acc=carry.acc, flags=flags, logs=logs, final=carry)
+        final = carry if keep_final else None
+        return Result(acc=carry.acc, flags=flags, logs=logs, final_ctrl=carry.ctrl, final=final)
 
     axes = (params_in_axes, 0, 0, model_in_axes, None, None)
 
@@ -362,6 +376,8 @@ def make_runner(
         # body; vmap's scan rule then batches the body twice to find that fixed point, at
         # every level of the nested scans (log period, camera block, ticks): most of the
         # rollout's tracing time (docs/performance.md, attempt 10).
+        if model is None and model_in_axes is not None:
+            raise ValueError("model_in_axes is set: pass the batched model, not None")
         carry = jax.vmap(init, in_axes=axes)(params, dist, key, model, goals, q0)
         return jax.vmap(one, in_axes=axes + (0,))(params, dist, key, model, goals, q0, carry)
 
@@ -393,4 +409,4 @@ def run(
     goals = make_goals(sc, controller.senses, dtype, camera)
     runner = make_runner(plant, controller, tm, camera=camera, log=log)
     q0 = jnp.asarray(sc.start, dtype)
-    return runner(params, dists, keys[n_arms:], plant.model, goals, q0)
+    return runner(params, dists, keys[n_arms:], None, goals, q0)

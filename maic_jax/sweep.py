@@ -345,7 +345,7 @@ def evaluate(
         )
     run = runner_for(problem, axes, model is not None)
     if model is None:
-        m = put_shared(problem.plant.model, mesh)
+        m = None  # the plant's model, folded into the compiled rollout (make_runner)
     else:  # the fields of mc_model_in_axes batched, the rest shared
         m = jax.tree.map(
             lambda ax, x: put_batch(x, mesh, n_to) if ax == 0 else put_shared(x, mesh),
@@ -426,13 +426,13 @@ def _run_arms(problem: Problem, params: PyTree, dists, keys) -> dict[str, np.nda
         put_batch(params, mesh, n_to),
         put_batch(dists, mesh, n_to),
         put_batch(keys, mesh, n_to),
-        put_shared(problem.plant.model, mesh),
+        None,  # the plant's model, folded into the compiled rollout
         put_shared(problem.goals, mesh),
         put_shared(problem.q0, mesh),
     )
     keep = {"acc": res.acc, "flags": res.flags}
-    if isinstance(res.final.ctrl, OnlineState):  # the learned variances at the end
-        keep["learned"] = {f: jnp.exp(-v) for f, v in res.final.ctrl.log_prec.items()}
+    if isinstance(res.final_ctrl, OnlineState):  # the learned variances at the end
+        keep["learned"] = {f: jnp.exp(-v) for f, v in res.final_ctrl.log_prec.items()}
     out = jax.tree.map(lambda x: x[:n], fetch(keep))
     table = arm_table(out["acc"], out["flags"])
     table.update({f"learned_{f}": v for f, v in out.get("learned", {}).items()})

@@ -295,3 +295,26 @@ def test_closed_loop_reaches_each_vanilla_goal(closed_loop, arm):
         assert err < BOUND[name], f"{name}: goal {k + 1} missed by {err:.4f} rad"
     assert np.all(np.abs(np.asarray(res.logs["tau"][arm])) <= panda.TAU_MAX + 1e-9)
     assert float(res.acc["perception"]["n"][arm][0]) > 0  # the readout reached the metrics
+
+
+def test_runner_with_the_model_folded_in_equals_the_model_passed():
+    # model=None compiles plant.model in as constants (faster); the loop must not change
+    sc = scen.get("vanilla", hold_s=0.05, transient_s=0.025)
+    plant = scen.build_plant(sc)
+    dtype = plant.model.opt.timestep.dtype
+    ctrl = controllers.get("aic")
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys[:2])
+    runner = rollout.make_runner(plant, ctrl, rollout.timing(sc, plant.dt), log=False)
+    goals, q0 = rollout.make_goals(sc, (), dtype), jnp.asarray(sc.start, dtype)
+    args = (ctrl.default_params(), dists, keys[2:])
+    passed = jax.device_get(runner(*args, plant.model, goals, q0))
+    folded = jax.device_get(runner(*args, None, goals, q0))
+    assert float(passed.acc["goal"]["n"][0][0]) == 200 * 7  # 4 goals x 50 ticks x 7 joints
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12), passed.acc, folded.acc)
+    assert all(np.array_equal(passed.flags[k], folded.flags[k]) for k in passed.flags)
+    batched = rollout.make_runner(
+        plant, ctrl, rollout.timing(sc, plant.dt), model_in_axes=scen.model_in_axes(plant.model)
+    )
+    with pytest.raises(ValueError, match="model_in_axes"):
+        batched(*args, None, goals, q0)
