@@ -8,6 +8,7 @@
 #   bash bench/gpu_suite.sh OUT search   the gain search alone (SEARCH_S box, SEARCH_CHUNK arms)
 #   bash bench/gpu_suite.sh OUT vaeloop  batched closed loop of MAIC-VAE with in-loop images
 #   bash bench/gpu_suite.sh OUT big      plant + AIC at 131,072 and 262,144 arms, both plants
+#   bash bench/gpu_suite.sh OUT loop     the rollout against a hand-written loop
 #   bash bench/gpu_suite.sh OUT sweeps   trials/s against batch size
 #   bash bench/gpu_suite.sh OUT mvae     50k image set with the in-loop camera, full MVAE, bench/vae
 # Device command: python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir
@@ -65,6 +66,9 @@ vaeloop)  # MAIC-VAE with in-loop images, batched (compiles in parallel threads)
 big)  # plant + AIC at the largest batches (the 1000x-baseline target), both plants
   BENCH_CONTROLLERS=${BENCH_CONTROLLERS:-aic} BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
     BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
+  ;;
+loop)  # the rollout against a hand-written loop (bench/loop_overhead.py, 65,536 arms)
+  run "${LOOP_S:-200}" loop_overhead
   ;;
 sweeps)  # trials/s against batch size
   run "${SWEEPS_S:-150}" sweeps
