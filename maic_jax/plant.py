@@ -143,8 +143,8 @@ def make_plant(mj_model: mujoco.MjModel | None = None, limit_constraint: bool = 
     arm that leaves it is not pushed back, so it is flagged ``over_limit`` at
     ``LIMIT_TOLERANCE`` past the range. Meant with ``step(..., stop_failed=True)``, which
     then holds that arm, as the Franka's reflex stops a robot at its limits. Without the
-    limit rows a batch skips MuJoCo's Newton solve (1.4-1.9x faster on the CPU,
-    docs/performance.md attempt 18).
+    limit rows a batch skips MuJoCo's Newton solve (the bare step 1.5x faster at 128 arms on
+    the CPU, 1.6x on an H100: docs/performance.md attempt 18).
     """
     mj_model = panda.mj_model() if mj_model is None else mj_model
     if mj_model.nu != panda.N_JOINTS:

@@ -326,8 +326,8 @@ def make_runner(
     unless their ``in_axes`` say otherwise (a gain sweep: ``params_in_axes=0``; domain
     randomisation: ``model_in_axes=scenarios.model_in_axes(model)``). ``model=None`` runs
     ``plant.model`` as constants of the compiled program, which XLA can fold into MJX's
-    step (5-12% faster on the CPU than the model passed as an argument, probes; the
-    measured loop is ``bench/loop_overhead.py``, docs/performance.md attempt 19).
+    step (7% faster on the CPU than the model passed as an argument in
+    ``bench/loop_overhead.py``, docs/performance.md attempt 19).
     ``stop_failed``: failed arms are held at rest (:func:`maic_jax.plant.step`), for sweeps
     that discard them. ``keep_final``: return the whole final Carry (the MJX data of every
     arm) in ``Result.final``; off, XLA drops the loop's carried MJX fields that nothing reads
