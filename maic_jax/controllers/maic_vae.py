@@ -132,16 +132,21 @@ def _jacobian_traces(model: mvae.Model, qs: Array) -> tuple[Array, Array]:
     return jax.vmap(one)(qs)
 
 
-def _goal_traces(model: mvae.Model, qs: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+def goal_traces(model: mvae.Model, qs: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """(tr(J_v^T W J_v), tr(J_q^T J_q)) per configuration of ``qs`` (default: the paper's
+    goals), float64: what :func:`latent_gain` and :func:`image_variance` average."""
     qs = panda.GOALS if qs is None else np.asarray(qs)
     tv, tq = _jacobian_traces(model, jnp.asarray(qs, jnp.float32))
     return np.asarray(tv, np.float64), np.asarray(tq, np.float64)
 
 
-def latent_gain(model: mvae.Model, qs: np.ndarray | None = None) -> float:
+def latent_gain(
+    model: mvae.Model, qs: np.ndarray | None = None, traces: tuple | None = None
+) -> float:
     """gamma = 7 / mean trace(J_q J_q^T) over latents encoded from joint configurations
-    (default: the paper's goals)."""
-    return float(panda.N_JOINTS / np.mean(_goal_traces(model, qs)[1]))
+    (default: the paper's goals). ``traces``: :func:`goal_traces` of them, if at hand."""
+    traces = goal_traces(model, qs) if traces is None else traces
+    return float(panda.N_JOINTS / np.mean(traces[1]))
 
 
 def image_variance(
@@ -150,6 +155,7 @@ def image_variance(
     var_q: float = 3.0,
     k_q: float = 18.67,
     k_v: float = 0.2,
+    traces: tuple | None = None,
 ) -> float:
     """var_v such that the image term's curvature in z is ``ratio`` times the joints term's:
 
@@ -157,16 +163,18 @@ def image_variance(
 
     averaged over latents of the paper's goals. The paper sets Sigma_v to "the variances of
     the training dataset"; per pixel that is the mask W (up to scale), and this fixes the
-    scale, which otherwise depends on the number of pixels and on the decoder.
+    scale, which otherwise depends on the number of pixels and on the decoder. ``traces``:
+    :func:`goal_traces` of the goals, if at hand.
     """
-    tv, tq = _goal_traces(model)
+    tv, tq = goal_traces(model) if traces is None else traces
     return float(k_v * np.mean(tv) * var_q / (ratio * k_q * np.mean(tq)))
 
 
 def make_params(model: mvae.Model, **overrides) -> Params:
     """Params for a trained MVAE: the paper's variances and rates (k_a: the authors'
     code's 900), var_v from :func:`image_variance`; ``overrides`` replace any field."""
-    var_v = image_variance(model)
+    traces = goal_traces(model)  # one decoder-Jacobian pass for var_v and gamma
+    var_v = image_variance(model, traces=traces)
     p = Params(
         model=model,
         var_q=3.0,
@@ -179,7 +187,7 @@ def make_params(model: mvae.Model, **overrides) -> Params:
         k_v=0.2,
         k_mu=18.67,
         k_a=900.0,
-        latent_gain=latent_gain(model),
+        latent_gain=latent_gain(model, traces=traces),
         use_image=1.0,
         dt=0.001,
     )
