@@ -32,11 +32,7 @@ PLANTS = ("table", "sweep")
 def numpy_aic_baseline(n_steps: int, plant: str = "table") -> float:
     """Arm-steps/s of C MuJoCo + numpy AIC (var q 1, dq 1, mu 5, mu' 10, k_mu 11.67, k_a 200),
     on the C model of ``plant`` (the same limit rows as the MJX plant it is compared with)."""
-    m = (
-        panda.mj_model()
-        if plant == "table"
-        else scen.build_plant(scen.get("vanilla"), False).mj_model
-    )
+    m = panda.mj_model() if plant == "table" else plant_lib.without_arm_limits(panda.mj_model())
     d = mujoco.MjData(m)
     d.qpos[:] = panda.HOME
     pq, pdq, pmu, pdmu, k_mu, k_a, dt = 1.0, 1.0, 0.2, 0.1, 11.67, 200.0, 1e-3

@@ -134,11 +134,20 @@ BAND_POINT_LINK1 = (0.0, 0.08, -0.1)
 BAND_POINT_LINK7 = (0.0, 0.0, 0.05)
 
 
+def without_arm_limits(mj_model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of ``mj_model`` whose seven arm joints are not limited (other joints are)."""
+    mj_model = copy.copy(mj_model)
+    arm = [mj_model.joint(f"joint{i + 1}").id for i in range(panda.N_JOINTS)]
+    mj_model.jnt_limited[arm] = 0
+    return mj_model
+
+
 def make_plant(mj_model: mujoco.MjModel | None = None, limit_constraint: bool = True) -> Plant:
     """Wrap a C model (default: the bundled Panda) for MJX stepping.
 
     ``limit_constraint=False`` takes the arm's seven joint limits out of the constraint
-    solve (on a copy of ``mj_model``; a payload's own limits stay). An arm inside its range
+    solve (on a copy of ``mj_model``, :func:`without_arm_limits`; a payload's own limits
+    stay). An arm inside its range
     moves exactly as before, since a limit row only acts once a joint is past its range; an
     arm that leaves it is not pushed back, so it is flagged ``over_limit`` at
     ``LIMIT_TOLERANCE`` past the range. Meant with ``step(..., stop_failed=True)``, which
@@ -150,9 +159,7 @@ def make_plant(mj_model: mujoco.MjModel | None = None, limit_constraint: bool = 
     if mj_model.nu != panda.N_JOINTS:
         raise ValueError(f"plant model must have 7 actuators, has {mj_model.nu}")
     if not limit_constraint:
-        mj_model = copy.copy(mj_model)
-        arm = [mj_model.joint(f"joint{i + 1}").id for i in range(panda.N_JOINTS)]
-        mj_model.jnt_limited[arm] = 0
+        mj_model = without_arm_limits(mj_model)
     model = mjx.put_model(mj_model)
     return Plant(
         mj_model=mj_model,
