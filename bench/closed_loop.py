@@ -8,6 +8,7 @@ FCI emulation, one arm in a Python loop; the ratio is reported per row.
 
 from __future__ import annotations
 
+import re
 import time
 from typing import NamedTuple
 
@@ -17,7 +18,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from bench.common import save_partial
+from bench.common import kernels_per_run, save_partial
 from maic_jax import controllers as registry
 from maic_jax import experiments, panda, rollout
 from maic_jax import plant as plant_lib
@@ -96,8 +97,9 @@ def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str 
 
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys)
-    args = (keys, dists, model)
-    return jax.jit(run).lower(*args), args, n_steps
+    args = (keys, dists)
+    # the model closed over (constants of the program), as the rollouts run it (model=None)
+    return jax.jit(lambda keys, dists: run(keys, dists, model)).lower(*args), args, n_steps
 
 
 class _Acc(NamedTuple):
@@ -125,6 +127,18 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     return runner.lower(*args), args, tm.n_steps
 
 
+def hlo_kernels(compiled, n_steps: int) -> dict | None:
+    """Kernel launches of a compiled rollout per tick (:func:`bench.common.kernels_per_run`
+    over ``n_steps`` ticks; on a CPU the "kernels" are XLA:CPU's, not comparable with a
+    GPU's). ``None`` where the runtime gives no HLO text."""
+    try:
+        text = compiled.as_text()
+    except Exception:  # noqa: BLE001  (not every runtime provides it)
+        return None
+    return {"kernels_per_tick": kernels_per_run(text) / n_steps,
+            "fusions_in_module": len(re.findall(r"\sfusion\(", text))}  # fmt: skip
+
+
 def measure(
     name: str, batch: int, compiled, args, n_steps: int, compile_s: float, plant: str = "table"
 ) -> dict:
@@ -137,8 +151,9 @@ def measure(
     dt = time.perf_counter() - t0
     ok = bool(np.all(np.isfinite(np.asarray(res["goal"]["sq"]))))
     return {"controller": name, "plant": plant, "batch": batch,
-            "arm_steps_per_s": batch * n_steps / dt,
-            "compile_s": compile_s, "first_run_s": first_s, "finite": ok}  # fmt: skip
+            "arm_steps_per_s": batch * n_steps / dt, "n_steps": n_steps,
+            "compile_s": compile_s, "first_run_s": first_s, "finite": ok,
+            "hlo": hlo_kernels(compiled, n_steps)}  # fmt: skip
 
 
 def _compile(low) -> tuple:
@@ -167,8 +182,11 @@ def _compile_all(lowered: dict) -> dict:
 def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dict:
     """``controllers`` / ``batches`` / ``plants`` default to ``$BENCH_CONTROLLERS`` /
     ``$BENCH_BATCHES`` / ``$BENCH_PLANTS`` (comma lists, for time-boxed device calls) or AIC,
-    MAIC-GP, MAIC-VAE at the sizes below, on the table's plant. Each row's ratio is against
-    the baseline on the same plant's C model, measured in the same run."""
+    MAIC-GP, MAIC-VAE at the sizes below, on the table's plant; ``$BENCH_STEPS`` ticks per
+    rollout (default 1000). Sizes asked for are all run (a size that runs out of memory is
+    reported in ``errors``, and larger ones of that case are skipped); the default sizes cap
+    MAIC-VAE's image batch. Each row's ratio is against the baseline on the same plant's C
+    model, measured in the same run."""
     import os
 
     gpu = jax.default_backend() != "cpu"
@@ -182,9 +200,12 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         controllers = env_c.split(",") if env_c else ("aic", "maic-gp", "maic-vae")
     if batches is None and env_b:
         batches = [int(b) for b in env_b.split(",")]
+    chosen = batches is not None  # sizes asked for are all run, up to the memory limit
     if batches is None:
         batches = [1, 8] if quick else ([1, 8192, 131072] if gpu else [1, 16, 128])
-    n_steps = 200 if quick else 1000
+    n_steps = int(os.environ.get("BENCH_STEPS", 200 if quick else 1000))
+    if n_steps < 1:
+        raise ValueError(f"BENCH_STEPS must be a positive number of ticks, got {n_steps}")
     bases = {p: numpy_aic_baseline(2000 if quick else 10000, p) for p in plants}
     rows, errors = [], {}
     present = (*registry.names(), *PLANT_ONLY)
@@ -192,10 +213,10 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     for name in controllers:
         if name not in present:
             continue
-        extra = [1024] if gpu and name == "maic-vae" and 1024 not in batches else []
+        extra = [1024] if gpu and name == "maic-vae" and not chosen else []
         for b in batches + extra:
-            # images cost far more than the plant: cap the image batch on CPU
-            if name == "maic-vae" and b > (1024 if gpu else 16):
+            # images cost far more than the plant: the default sizes cap the image batch
+            if name == "maic-vae" and not chosen and b > (1024 if gpu else 16):
                 continue
             cases += [(name, b, p) for p in plants]
     lowered, args, steps = {}, {}, {}

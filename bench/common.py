@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import time
 from pathlib import Path
 
@@ -55,3 +56,77 @@ def save_partial(name: str, res: dict) -> None:
         meta = run_meta(f"python -m bench --only {name} (partial: rows finished so far)")
         path = Path(d) / f"{name}_partial-{meta['platform']}.json"
         path.write_text(json.dumps({**meta, **res}, indent=2, default=float))
+
+
+#: HLO opcodes that launch no kernel of their own (bookkeeping, or control flow whose
+#: bodies are counted instead).
+_NO_KERNEL = {
+    "parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while", "call",
+    "conditional", "after-all", "opt-barrier", "partition-id", "replica-id", "add-dependency",
+}  # fmt: skip
+
+
+def _opcode(instruction: str) -> str | None:
+    """The opcode of one HLO instruction line ``%x = <type> opcode(...)``."""
+    rest = instruction.split(" = ", 1)[1].lstrip()
+    if rest.startswith("("):  # a tuple type, which may hold parentheses, '=' and spaces
+        depth, end = 0, len(rest)
+        for pos, ch in enumerate(rest):
+            depth += (ch == "(") - (ch == ")")
+            if depth == 0:
+                end = pos + 1
+                break
+        rest = rest[end:]
+    else:
+        rest = rest.split(" ", 1)[1] if " " in rest else ""
+    m = re.match(r"\s*([a-z][a-z0-9-]*)\(", rest)
+    return m.group(1) if m else None
+
+
+def kernels_per_run(hlo_text: str) -> int:
+    """Kernel launches of one run of an optimised HLO module (``compiled.as_text()``).
+
+    Every instruction of a non-fused computation that is not bookkeeping is one launch (on
+    a GPU: a fusion, a library call, a copy); a ``while`` adds its body and condition times
+    its trip count (XLA's ``known_trip_count``; 1 where unknown), a ``call`` its callee, a
+    ``conditional`` its largest branch. Fused computations are reached only through their
+    fusion, so they count once. A static count: it says how many kernels a loop launches
+    per tick, not how long they take.
+    """
+    comps: dict[str, list[str]] = {}
+    entry, cur = None, None
+    for line in hlo_text.splitlines():
+        if line and not line[0].isspace() and line.rstrip().endswith("{"):
+            words = line.split()
+            name = (words[1] if words[0] == "ENTRY" else words[0]).lstrip("%")
+            cur = comps.setdefault(name, [])
+            entry = name if words[0] == "ENTRY" else entry
+        elif cur is not None and line.startswith("  ") and " = " in line:
+            cur.append(line)
+    if entry is None:
+        raise ValueError("no ENTRY computation in the HLO text")
+    memo: dict[str, int] = {}
+
+    def count(name: str) -> int:
+        if name not in memo:
+            n = 0
+            for line in comps.get(name, ()):
+                op = _opcode(line)
+                if op == "while":
+                    trip = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
+                    inner = [re.search(rf"{k}=%?([\w.-]+)", line) for k in ("body", "condition")]
+                    per = sum(count(m.group(1)) for m in inner if m)
+                    n += (int(trip.group(1)) if trip else 1) * per
+                elif op == "call":
+                    m = re.search(r"to_apply=%?([\w.-]+)", line)
+                    n += count(m.group(1)) if m else 0
+                elif op == "conditional":
+                    m = re.search(r"branch_computations=\{([^}]*)\}", line)
+                    names = [b.strip().lstrip("%") for b in m.group(1).split(",")] if m else []
+                    n += 1 + max((count(b) for b in names), default=0)
+                elif op is not None and op not in _NO_KERNEL:
+                    n += 1
+            memo[name] = n
+        return memo[name]
+
+    return count(entry)
