@@ -8,6 +8,8 @@
 #   bash bench/gpu_suite.sh OUT search   the gain search alone (SEARCH_S box, SEARCH_CHUNK arms)
 #   bash bench/gpu_suite.sh OUT vaeloop  batched closed loop of MAIC-VAE with in-loop images
 #   bash bench/gpu_suite.sh OUT big      plant + AIC at 131,072 and 262,144 arms, both plants
+#   bash bench/gpu_suite.sh OUT mem      the same part, packed on its own (BENCH_BATCHES up to
+#                                        the memory limit, BENCH_STEPS ticks)
 #   bash bench/gpu_suite.sh OUT loop     the rollout against a hand-written loop
 #   bash bench/gpu_suite.sh OUT sweeps   trials/s against batch size
 #   bash bench/gpu_suite.sh OUT mvae     50k image set with the in-loop camera, full MVAE, bench/vae
@@ -63,7 +65,7 @@ c)  # then the batched closed loop (compiles run in parallel threads)
 vaeloop)  # MAIC-VAE with in-loop images, batched (compiles in parallel threads)
   BENCH_CONTROLLERS=maic-vae BENCH_BATCHES=${BENCH_BATCHES:-1,256,1024} run "${CLOSED_S:-500}" closed_loop
   ;;
-big)  # plant + AIC at the largest batches (the 1000x-baseline target), both plants
+big|mem)  # plant + AIC at the largest batches (the 1000x target; mem: the memory limit)
   BENCH_CONTROLLERS=${BENCH_CONTROLLERS:-aic} BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
     BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
   ;;
