@@ -84,14 +84,16 @@ def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str 
                 d = jax.lax.scan(lambda d, _: (mjx.step(model, d), None), d, None, n_steps)[0]
                 return {"goal": {"sq": d.qpos}}  # shaped like a rollout's acc for measure()
 
-            def tick(s, _):
+            def tick(c, _):
+                s, read = c
                 s = plant_lib.step(plant, model, dist, s, zero, stop_failed)
-                if kind == "plant-step+readings":
-                    return s, plant_lib.observe(dist, s).q.sum()
-                return s, None
+                if kind == "plant-step+readings":  # summed into the output: not dead code
+                    read = read + plant_lib.observe(dist, s).q
+                return (s, read), None
 
-            s = jax.lax.scan(tick, plant_lib.init(plant, model, q0, key), None, n_steps)[0]
-            return {"goal": {"sq": s.data.qpos}}
+            c0 = (plant_lib.init(plant, model, q0, key), jnp.zeros((panda.N_JOINTS,), dtype))
+            s, read = jax.lax.scan(tick, c0, None, n_steps)[0]
+            return {"goal": {"sq": s.data.qpos[: panda.N_JOINTS] + read}}
 
         return _Acc(jax.vmap(one)(keys, dists))
 
