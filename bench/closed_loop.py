@@ -155,7 +155,7 @@ def measure(
     return {"controller": name, "plant": plant, "batch": batch,
             "arm_steps_per_s": batch * n_steps / dt, "n_steps": n_steps,
             "compile_s": compile_s, "first_run_s": first_s, "finite": ok,
-            "hlo": hlo_kernels(compiled, n_steps)}  # fmt: skip
+            **(hlo_kernels(compiled, n_steps) or {})}  # fmt: skip
 
 
 def _compile(low) -> tuple:
