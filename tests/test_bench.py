@@ -20,3 +20,18 @@ def test_kernels_per_run_counts_a_loop_body_once_per_trip():
     per_trip = (b - a) / 7
     assert per_trip >= 1 and per_trip == int(per_trip)
     assert a - 7 * per_trip >= 0  # what runs once, outside the loop
+
+
+def test_the_readings_floor_runs_the_readings(monkeypatch):
+    # bench/closed_loop.py's floors: the noise draw must be part of the timed program (an
+    # unused scan output is dropped by XLA, and the floor then measured nothing)
+    import bench.closed_loop as closed_loop
+
+    monkeypatch.setenv("BENCH_STEPS", "10")
+    res = closed_loop.run(
+        quick=True, controllers=("plant-step", "plant-step+readings"), batches=[2], plants=["sweep"]
+    )
+    rows = {r["controller"]: r for r in res["throughput"]}
+    assert not res["errors"] and set(rows) == {"plant-step", "plant-step+readings"}
+    assert all(r["finite"] and r["n_steps"] == 10 for r in rows.values())
+    assert rows["plant-step+readings"]["kernels_per_tick"] > rows["plant-step"]["kernels_per_tick"]
