@@ -89,7 +89,9 @@ def render(results_dir: Path, doc: Path) -> None:
                             if c in r and not (c == "plant" and r[c] == "table")
                         )
                         name = f"{f.stem}:{k}" + (f":{tag}" if tag else "")
-                        curves.setdefault(name, []).append((r["batch"], r["arm_steps_per_s"]))
+                        panel = "GPU" if res.get("platform") == "gpu" else "CPU"
+                        pts = curves.setdefault(panel, {}).setdefault(name, [])
+                        pts.append((r["batch"], r["arm_steps_per_s"]))
         scalars = [
             (k, v)
             for k, v in _flat({k: v for k, v in res.items() if not _is_row_dict(v)})
@@ -110,26 +112,48 @@ def render(results_dir: Path, doc: Path) -> None:
             parts += [f"| {k} | {_fmt(v)} |" for k, v in scalars]
             parts.append("")
     if curves:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
-        for name, pts in curves.items():
-            b, s = zip(*sorted(pts), strict=True)
-            ax.plot(b, s, marker="o", label=name)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("batch (arms)")
-        ax.set_ylabel("arm-steps / s")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-        fig.tight_layout()
-        img = doc.parent / "img" / "throughput.png"
-        img.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(img)
-        plt.close(fig)
+        _plot(curves, doc.parent / "img" / "throughput.png")
         parts.insert(plot_at, "\n![throughput against batch size](img/throughput.png)\n")
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text("\n".join(parts) + "\n")
+
+
+def _plot(curves: dict, img: Path) -> None:
+    """Throughput against batch size, one panel per platform, one line per curve of two or
+    more batch sizes (single sizes are in the tables); the legends sit under the panels."""
+    import itertools
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = {
+        p: {n: sorted(pts) for n, pts in c.items() if len({b for b, _ in pts}) >= 2}
+        for p, c in sorted(curves.items())
+    }
+    panels = {p: c for p, c in panels.items() if c}
+    if not panels:
+        return
+    rows = max(len(c) for c in panels.values())
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(5.5 * len(panels), 3.6 + 0.16 * rows), dpi=120, squeeze=False
+    )
+    styles = list(
+        itertools.product(("-", "--", ":"), plt.rcParams["axes.prop_cycle"].by_key()["color"])
+    )
+    for ax, (panel, c) in zip(axes[0], panels.items(), strict=True):
+        for (name, pts), (ls, color) in zip(c.items(), itertools.cycle(styles)):
+            b, v = zip(*pts, strict=True)
+            ax.plot(b, v, marker="o", ms=3, ls=ls, color=color, label=name)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(panel)
+        ax.set_xlabel("batch (arms)")
+        ax.set_ylabel("arm-steps / s")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=1)
+    fig.tight_layout()
+    img.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(img, bbox_inches="tight")
+    plt.close(fig)
