@@ -74,7 +74,7 @@ def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str 
     stop_failed = plant_kind == "sweep"
     zero = jnp.zeros((panda.N_JOINTS,), dtype)
 
-    def run(keys, dists, model):
+    def run(keys, dists):  # the model closed over: constants, as the rollouts run it
         def one(key, dist):
             # distinct starts: arms that did not depend on the batched input would be
             # computed once by vmap
@@ -97,11 +97,14 @@ def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str 
 
         return _Acc(jax.vmap(one)(keys, dists))
 
+    args = _arms(sc, plant, batch, dtype)
+    return jax.jit(run).lower(*args), args, n_steps
+
+
+def _arms(sc: scen.Scenario, plant: plant_lib.Plant, batch: int, dtype) -> tuple:
+    """(keys, disturbances) of ``batch`` arms of ``sc``, seed 0."""
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys)
-    args = (keys, dists)
-    # the model closed over (constants of the program), as the rollouts run it (model=None)
-    return jax.jit(lambda keys, dists: run(keys, dists, model)).lower(*args), args, n_steps
+    return keys, jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys)
 
 
 class _Acc(NamedTuple):
@@ -121,8 +124,7 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     camera = experiments._camera_for(ctrl, plant)
     tm = rollout.timing(sc, plant.dt, n_steps * plant.dt, block=ctrl.slow_every)
     params = ctrl.default_params()
-    keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys)
+    keys, dists = _arms(sc, plant, batch, dtype)
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
     runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant)
     args = (params, dists, keys, None, goals, jnp.asarray(sc.start, dtype))  # model folded in
