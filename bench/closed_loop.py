@@ -143,6 +143,19 @@ def hlo_kernels(compiled, n_steps: int) -> dict | None:
             "fusions_in_module": len(re.findall(r"\sfusion\(", text))}  # fmt: skip
 
 
+def memory_footprint(compiled, batch: int) -> dict | None:
+    """Device memory a compiled rollout asks for (XLA's ``memory_analysis``: arguments,
+    outputs and temporaries, less what outputs alias), in all and per arm, known before it
+    runs; ``None`` where the runtime gives no analysis."""
+    try:
+        m = compiled.memory_analysis()
+        total = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+                 - m.alias_size_in_bytes)  # fmt: skip
+    except Exception:  # noqa: BLE001  (not every runtime provides it)
+        return None
+    return {"device_bytes": int(total), "bytes_per_arm": total / batch}
+
+
 def measure(
     name: str, batch: int, compiled, args, n_steps: int, compile_s: float, plant: str = "table"
 ) -> dict:
@@ -157,7 +170,8 @@ def measure(
     return {"controller": name, "plant": plant, "batch": batch,
             "arm_steps_per_s": batch * n_steps / dt, "n_steps": n_steps,
             "compile_s": compile_s, "first_run_s": first_s, "finite": ok,
-            **(hlo_kernels(compiled, n_steps) or {})}  # fmt: skip
+            **(hlo_kernels(compiled, n_steps) or {}),
+            **(memory_footprint(compiled, batch) or {})}  # fmt: skip
 
 
 def _compile(low) -> tuple:

@@ -27,15 +27,24 @@ def run_meta(command: str) -> dict:
     }
 
 
+def _wait(carry):
+    """Block until ``carry`` is computed. A single array waits through its own method:
+    ``jax.block_until_ready`` flattens its argument as a pytree first, which cost 6 us a call
+    on the 2-core CPU (21 against 15 us for a jitted ``x + 1``), a third of the floor."""
+    if isinstance(carry, jax.Array):
+        return carry.block_until_ready()
+    return jax.block_until_ready(carry)
+
+
 def time_calls(fn, carry, n: int, warm: int) -> dict:
     """Latency of ``carry = fn(carry)`` (state fed back, as in a loop): ``warm`` untimed calls,
-    then ``n`` calls each ``block_until_ready`` and timed with ``time.perf_counter``; us."""
+    then ``n`` calls each waited for (:func:`_wait`) and timed with ``time.perf_counter``; us."""
     for _ in range(warm):
-        carry = jax.block_until_ready(fn(carry))
+        carry = _wait(fn(carry))
     ts = np.empty(n)
     for i in range(n):
         t0 = time.perf_counter()
-        carry = jax.block_until_ready(fn(carry))
+        carry = _wait(fn(carry))
         ts[i] = time.perf_counter() - t0
     us = ts * 1e6
     return {

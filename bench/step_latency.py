@@ -3,7 +3,7 @@ GPU on a GPU machine), for every registered controller.
 
 For each name in :func:`maic_jax.controllers.names` (so controllers that land later are
 picked up unchanged): ``jax.jit(step)`` on that device, with the arm at home and the
-goal q_d1; warm calls first, then ``n`` timed calls, each one ``block_until_ready`` and
+goal q_d1; warm calls first, then ``n`` timed calls, each one waited for and
 timed with ``time.perf_counter`` (state fed back, as in the loop). Reports median and p99
 in microseconds, and the same for ``slow_step`` (and ``slow_step_fixed_params``) where a
 controller has one. Readings a
@@ -14,7 +14,8 @@ weights) is reported with its error instead of a figure.
 
 Baselines in the same run: ``dispatch_floor``, a jitted ``x + 1`` on a (7,) array (the
 fixed cost of calling any jitted function from Python here), ``dispatch_floor_packed``
-(two vectors in, two out: the floor of ``step_packed``), and per controller
+(two vectors in, two out: the floor of ``step_packed``), ``dispatch_floor_two_in_one_out``
+(the same with one vector out), and per controller
 ``dispatch_same_pytrees``: a trivial jitted body with the controller's own params, state,
 obs and goal pytrees in and out (the cost of passing its leaves, which grows with their
 number). ``step_fixed_params``: the step with params baked into the compiled function, as a
@@ -23,7 +24,11 @@ alone, 1000 steps in one ``lax.scan`` divided by 1000 (the cost per tick inside 
 no Python call per step).
 ``step_packed``: the same step through
 :mod:`maic_jax.realtime` (params baked, state and readings packed into one vector each);
-``step_packed_sync``: the same with synchronous CPU dispatch, in a child process (CPU only).
+``step_packed_host_io``: the packed step as a robot's loop calls it, readings in from a numpy
+vector and the torque read back into numpy, against ``dispatch_floor_packed_host_io`` (the
+same I/O around a trivial body).
+``step_packed_sync`` / ``step_packed_host_io_sync``: the same with synchronous CPU dispatch,
+in a child process (CPU only).
 The figures are wall-clock on a shared machine:
 compare them only within one run.
 
@@ -46,6 +51,7 @@ precision.configure()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 from bench.common import save_partial, time_calls  # noqa: E402
 from maic_jax import controllers, kinematics, panda, realtime  # noqa: E402
@@ -80,10 +86,24 @@ def _case(ctrl):
 
 
 def _time_packed(ctrl, params, obs: Obs, goal: Goal, n: int, warm: int) -> dict:
-    """Packed for a real loop (maic_jax.realtime): one state vector, one readings vector."""
+    """Packed for a real loop (maic_jax.realtime): one state vector, one readings vector.
+
+    ``step_packed``: the readings already on the device, the state waited for.
+    ``step_packed_host_io``: what a loop around a robot pays, the readings handed in as a
+    numpy vector (as they come from its driver) and the torque read back into numpy."""
     rt = realtime.make_packed_step(ctrl, params, obs, goal)
     y = rt.pack(obs, goal)
-    return time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm)
+    y_host = np.asarray(y)
+
+    def host_io(x):
+        x, tau = rt.step(x, y_host)
+        np.asarray(tau)  # the torque that goes to the robot
+        return x
+
+    return {
+        "step_packed": time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm),
+        "step_packed_host_io": time_calls(host_io, rt.x0, n, warm),
+    }
 
 
 def measure(name: str, n: int, warm: int) -> dict:
@@ -99,7 +119,7 @@ def measure(name: str, n: int, warm: int) -> dict:
         out["step_fixed_params"] = time_calls(
             lambda s: fixed(s[0], obs, goal), (state0, None), n, warm
         )
-        out["step_packed"] = _time_packed(ctrl, params, obs, goal, n, warm)
+        out.update(_time_packed(ctrl, params, obs, goal, n, warm))
 
         # the step's own cost with no call around it: 1000 steps inside one lax.scan
         def steps(st):
@@ -132,7 +152,8 @@ def measure(name: str, n: int, warm: int) -> dict:
 
 
 def packed_latency(name: str, n: int, warm: int) -> dict:
-    """``step_packed`` alone (what :func:`sync_packed` times in a child process)."""
+    """``step_packed`` and ``step_packed_host_io`` alone (what :func:`sync_packed` times in a
+    child process)."""
     ctrl = controllers.get(name)
     with jax.default_device(_timing_device()):
         return _time_packed(ctrl, *_case(ctrl), n, warm)
@@ -170,6 +191,18 @@ def run(quick: bool = False) -> dict:
         floor2 = jax.jit(lambda v, w: (v + 1, w[:7]))
         w = jnp.zeros(21)
         baseline_packed = time_calls(lambda v: floor2(v, w)[0], x, n, warm)
+        # two in, one out: what a layout with the torque inside the state vector would cost
+        floor21 = jax.jit(lambda v, w: v + w[:7])
+        baseline_one_out = time_calls(lambda v: floor21(v, w), x, n, warm)
+        # and with the readings from numpy and the "torque" back into numpy (a robot's loop)
+        w_host = np.zeros(21)
+
+        def floor_host_io(v):
+            v, u = floor2(v, w_host)
+            np.asarray(u)
+            return v
+
+        baseline_host_io = time_calls(floor_host_io, x, n, warm)
     results = {}
     for name in controllers.names():
         try:
@@ -180,7 +213,11 @@ def run(quick: bool = False) -> dict:
     if dev.platform == "cpu":
         ok = [k for k, v in results.items() if "error" not in v]
         for k, v in sync_packed(ok, n, warm).items():
-            results[k]["step_packed_sync"] = v
+            if "error" in v:
+                results[k]["step_packed_sync"] = v
+                continue
+            results[k]["step_packed_sync"] = v["step_packed"]
+            results[k]["step_packed_host_io_sync"] = v["step_packed_host_io"]
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
@@ -191,6 +228,8 @@ def run(quick: bool = False) -> dict:
         "quick": quick,
         "dispatch_floor": baseline,
         "dispatch_floor_packed": baseline_packed,
+        "dispatch_floor_packed_host_io": baseline_host_io,
+        "dispatch_floor_two_in_one_out": baseline_one_out,
         "controllers": results,
     }
 

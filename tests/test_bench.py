@@ -35,3 +35,13 @@ def test_the_readings_floor_runs_the_readings(monkeypatch):
     assert not res["errors"] and set(rows) == {"plant-step", "plant-step+readings"}
     assert all(r["finite"] and r["n_steps"] == 10 for r in rows.values())
     assert rows["plant-step+readings"]["kernels_per_tick"] > rows["plant-step"]["kernels_per_tick"]
+    assert all(r["device_bytes"] > 0 for r in rows.values())
+
+
+def test_memory_footprint_counts_arguments_and_outputs():
+    from bench.closed_loop import memory_footprint
+
+    x = jnp.zeros((64, 100), jnp.float32)
+    m = memory_footprint(jax.jit(lambda v: v * 2).lower(x).compile(), 64)
+    assert m["device_bytes"] >= 2 * x.nbytes  # the argument and the (undonated) output
+    assert m["bytes_per_arm"] == m["device_bytes"] / 64
