@@ -63,6 +63,10 @@ def numpy_aic_baseline(n_steps: int, plant: str = "table") -> float:
 #: the error sums.
 BARE = "mjx-step"
 PLANT_ONLY = (BARE, "plant-step", "plant-step+readings")
+#: A controller's name with this suffix (``aic+model-arg``) runs the same rollout with the
+#: plant's model passed to the runner as an argument instead of folded in as constants
+#: (attempt 19 folded it; on a GPU the two differ, see docs/performance.md).
+MODEL_ARG = "+model-arg"
 
 
 def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str = BARE):
@@ -116,7 +120,8 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     :data:`PLANTS`) and its arguments; one of :data:`PLANT_ONLY` for a plant alone."""
     if name in PLANT_ONLY:
         return prepare_bare(batch, n_steps, plant_kind, name)
-    ctrl = registry.get(name)
+    model_arg = name.endswith(MODEL_ARG)
+    ctrl = registry.get(name.removesuffix(MODEL_ARG))
     sc = scen.get("vanilla")
     sweep_plant = plant_kind == "sweep"
     plant = scen.build_plant(sc, limit_constraint=not sweep_plant)
@@ -127,7 +132,8 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     keys, dists = _arms(sc, plant, batch, dtype)
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
     runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant)
-    args = (params, dists, keys, None, goals, jnp.asarray(sc.start, dtype))  # model folded in
+    model = plant.model if model_arg else None  # None: the model folded in as constants
+    args = (params, dists, keys, model, goals, jnp.asarray(sc.start, dtype))
     return runner.lower(*args), args, tm.n_steps
 
 
@@ -229,7 +235,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     present = (*registry.names(), *PLANT_ONLY)
     cases = []
     for name in controllers:
-        if name not in present:
+        if name.removesuffix(MODEL_ARG) not in present:
             continue
         extra = [1024] if gpu and name == "maic-vae" and not chosen else []
         for b in batches + extra:

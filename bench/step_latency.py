@@ -13,7 +13,9 @@ is not part of the step). A controller that cannot be built here (e.g. missing t
 weights) is reported with its error instead of a figure.
 
 Baselines in the same run: ``dispatch_floor``, a jitted ``x + 1`` on a (7,) array (the
-fixed cost of calling any jitted function from Python here), ``dispatch_floor_packed``
+fixed cost of calling any jitted function from Python here), ``dispatch_floor_pytree_wait``
+(the same call waited for through ``jax.block_until_ready`` on a one-leaf tuple, as the
+pytree rows are), ``dispatch_floor_packed``
 (two vectors in, two out: the floor of ``step_packed``), ``dispatch_floor_two_in_one_out``
 (the same with one vector out), and per controller
 ``dispatch_same_pytrees``: a trivial jitted body with the controller's own params, state,
@@ -187,6 +189,8 @@ def run(quick: bool = False) -> dict:
         x = jnp.zeros(7)
         floor = jax.jit(lambda v: v + 1)
         baseline = time_calls(floor, x, n, warm)
+        # the same, waited for through jax.block_until_ready (what the pytree rows pay)
+        pytree_wait = time_calls(lambda c: (floor(c[0]),), (x,), n, warm)
         # the packed convention's floor: two vectors in, two out, no arithmetic to speak of
         floor2 = jax.jit(lambda v, w: (v + 1, w[:7]))
         w = jnp.zeros(21)
@@ -227,6 +231,7 @@ def run(quick: bool = False) -> dict:
         "x64": bool(jax.config.jax_enable_x64),
         "quick": quick,
         "dispatch_floor": baseline,
+        "dispatch_floor_pytree_wait": pytree_wait,
         "dispatch_floor_packed": baseline_packed,
         "dispatch_floor_packed_host_io": baseline_host_io,
         "dispatch_floor_two_in_one_out": baseline_one_out,
