@@ -63,10 +63,19 @@ def numpy_aic_baseline(n_steps: int, plant: str = "table") -> float:
 #: the error sums.
 BARE = "mjx-step"
 PLANT_ONLY = (BARE, "plant-step", "plant-step+readings")
-#: A controller's name with this suffix (``aic+model-arg``) runs the same rollout with the
-#: plant's model passed to the runner as an argument instead of folded in as constants
-#: (attempt 19 folded it; on a GPU the two differ, see docs/performance.md).
-MODEL_ARG = "+model-arg"
+#: A controller's name with one of these suffixes (``aic+model-arg``) runs the same rollout
+#: with the plant's model passed to the runner as an argument, or folded in as constants
+#: (``rollout.model_arg(plant, fold)``); without one, the library's default for the
+#: backend (folded on a CPU, attempt 19; passed on a GPU, attempt 21).
+MODEL_SUFFIXES = {"+model-arg": False, "+model-folded": True}
+
+
+def _split_model_suffix(name: str) -> tuple[str, bool | None]:
+    """(controller name, fold_model) of a case name."""
+    for suffix, fold in MODEL_SUFFIXES.items():
+        if name.endswith(suffix):
+            return name.removesuffix(suffix), fold
+    return name, None
 
 
 def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str = BARE):
@@ -120,8 +129,8 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     :data:`PLANTS`) and its arguments; one of :data:`PLANT_ONLY` for a plant alone."""
     if name in PLANT_ONLY:
         return prepare_bare(batch, n_steps, plant_kind, name)
-    model_arg = name.endswith(MODEL_ARG)
-    ctrl = registry.get(name.removesuffix(MODEL_ARG))
+    base, fold = _split_model_suffix(name)
+    ctrl = registry.get(base)
     sc = scen.get("vanilla")
     sweep_plant = plant_kind == "sweep"
     plant = scen.build_plant(sc, limit_constraint=not sweep_plant)
@@ -132,7 +141,7 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     keys, dists = _arms(sc, plant, batch, dtype)
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
     runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant)
-    model = plant.model if model_arg else None  # None: the model folded in as constants
+    model = rollout.model_arg(plant, fold)  # None: folded in as constants
     args = (params, dists, keys, model, goals, jnp.asarray(sc.start, dtype))
     return runner.lower(*args), args, tm.n_steps
 
@@ -235,7 +244,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     present = (*registry.names(), *PLANT_ONLY)
     cases = []
     for name in controllers:
-        if name.removesuffix(MODEL_ARG) not in present:
+        if _split_model_suffix(name)[0] not in present:
             continue
         extra = [1024] if gpu and name == "maic-vae" and not chosen else []
         for b in batches + extra:

@@ -7,8 +7,8 @@ Per arm-step, best of ``repeats`` timed calls after a compiling one, same batch 
 - ``runner``: ``rollout.make_runner(..., log=False, stop_failed=True)``, the sweeps' loop,
   at the default log period (10 ticks) and with one log period for the whole run;
 - ``runner, model None``: the same runner with ``model=None``, the plant's model folded into
-  the compiled program as constants (the default of the sweeps and the table since attempt
-  19), instead of passed as an argument.
+  the compiled program as constants (the CPU's default since attempt 19; a GPU's is the
+  model passed, attempt 21, ``rollout.model_arg``), instead of passed as an argument.
 
 The difference between ``hand`` and ``runner`` is the rollout's own cost (log periods,
 carry layout, arguments instead of constants); docs/performance.md says what it showed.

@@ -114,8 +114,8 @@ def prepare_group(
     key = jnp.concatenate(keys)
     goals = rollout.make_goals(scs[0], controller.senses, dtype, camera)
     runner = rollout.make_runner(plant, controller, tm, camera=camera, log=log)
-    # model None: plant.model as constants of the compiled rollout (rollout.make_runner)
-    args = (params, dist, key, None, goals, jnp.asarray(scs[0].start, dtype))
+    # the plant's model: folded in on a CPU, passed on a GPU (rollout.model_arg)
+    args = (params, dist, key, rollout.model_arg(plant), goals, jnp.asarray(scs[0].start, dtype))
     return PreparedGroup(
         controller, params, tuple(scs), n_arms, runner.lower(*args), args, camera, log
     )

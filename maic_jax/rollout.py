@@ -326,8 +326,9 @@ def make_runner(
     unless their ``in_axes`` say otherwise (a gain sweep: ``params_in_axes=0``; domain
     randomisation: ``model_in_axes=scenarios.model_in_axes(model)``). ``model=None`` runs
     ``plant.model`` as constants of the compiled program, which XLA can fold into MJX's
-    step (7% faster on the CPU than the model passed as an argument in
-    ``bench/loop_overhead.py``, docs/performance.md attempt 19).
+    step: 7% faster on the CPU than the model passed as an argument, but 10% slower on an
+    H100 (``bench/loop_overhead.py``; docs/performance.md attempts 19 and 21).
+    :func:`model_arg` gives the backend's better choice.
     ``stop_failed``: failed arms are held at rest (:func:`maic_jax.plant.step`), for sweeps
     that discard them. ``keep_final``: return the whole final Carry (the MJX data of every
     arm) in ``Result.final``; off, XLA drops the loop's carried MJX fields that nothing reads
@@ -384,6 +385,19 @@ def make_runner(
     return jax.jit(batched)
 
 
+def fold_model_default() -> bool:
+    """Whether the plant's model runs folded into a compiled rollout by default: on a CPU
+    backend (attempt 19 in docs/performance.md), not on a GPU (attempt 21)."""
+    return jax.default_backend() == "cpu"
+
+
+def model_arg(plant: plant_lib.Plant, fold: bool | None = None) -> Any:
+    """The runner's ``model`` argument that runs ``plant.model``: None (folded in as
+    constants) where ``fold``, else the model itself (passed as an argument); ``fold=None``
+    takes :func:`fold_model_default`."""
+    return None if (fold_model_default() if fold is None else fold) else plant.model
+
+
 def run(
     controller: Controller,
     sc: scen.Scenario,
@@ -409,4 +423,4 @@ def run(
     goals = make_goals(sc, controller.senses, dtype, camera)
     runner = make_runner(plant, controller, tm, camera=camera, log=log)
     q0 = jnp.asarray(sc.start, dtype)
-    return runner(params, dists, keys[n_arms:], None, goals, q0)
+    return runner(params, dists, keys[n_arms:], model_arg(plant), goals, q0)

@@ -345,7 +345,7 @@ def evaluate(
         )
     run = runner_for(problem, axes, model is not None)
     if model is None:
-        m = None  # the plant's model, folded into the compiled rollout (make_runner)
+        m = _plant_model(problem, mesh)
     else:  # the fields of mc_model_in_axes batched, the rest shared
         m = jax.tree.map(
             lambda ax, x: put_batch(x, mesh, n_to) if ax == 0 else put_shared(x, mesh),
@@ -417,6 +417,14 @@ def evaluate_experiments(
     return out
 
 
+def _plant_model(problem: Problem, mesh) -> Any:
+    """The runner's ``model`` for the plant's own: None (folded into the compiled rollout,
+    the CPU's default) or the model replicated on the mesh (passed, the GPU's; attempt 21
+    in docs/performance.md)."""
+    model = rollout.model_arg(problem.plant)
+    return None if model is None else put_shared(model, mesh)
+
+
 def _run_arms(problem: Problem, params: PyTree, dists, keys) -> dict[str, np.ndarray]:
     mesh = device_mesh()
     n = np.asarray(keys).shape[0]
@@ -426,7 +434,7 @@ def _run_arms(problem: Problem, params: PyTree, dists, keys) -> dict[str, np.nda
         put_batch(params, mesh, n_to),
         put_batch(dists, mesh, n_to),
         put_batch(keys, mesh, n_to),
-        None,  # the plant's model, folded into the compiled rollout
+        _plant_model(problem, mesh),
         put_shared(problem.goals, mesh),
         put_shared(problem.q0, mesh),
     )

@@ -313,6 +313,8 @@ def test_runner_with_the_model_folded_in_equals_the_model_passed():
     assert float(passed.acc["goal"]["n"][0][0]) == 200 * 7  # 4 goals x 50 ticks x 7 joints
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12), passed.acc, folded.acc)
     assert all(np.array_equal(passed.flags[k], folded.flags[k]) for k in passed.flags)
+    # the backend's choice (attempt 21): folded on this CPU, the model itself when not folded
+    assert rollout.model_arg(plant) is None and rollout.model_arg(plant, fold=False) is plant.model
     batched = rollout.make_runner(
         plant, ctrl, rollout.timing(sc, plant.dt), model_in_axes=scen.model_in_axes(plant.model)
     )

@@ -45,3 +45,11 @@ def test_memory_footprint_counts_arguments_and_outputs():
     m = memory_footprint(jax.jit(lambda v: v * 2).lower(x).compile(), 64)
     assert m["device_bytes"] >= 2 * x.nbytes  # the argument and the (undonated) output
     assert m["bytes_per_arm"] == m["device_bytes"] / 64
+
+
+def test_a_case_name_says_whether_the_model_is_folded_in():
+    from bench.closed_loop import _split_model_suffix
+
+    assert _split_model_suffix("aic+model-arg") == ("aic", False)
+    assert _split_model_suffix("maic-gp+model-folded") == ("maic-gp", True)
+    assert _split_model_suffix("plant-step+readings") == ("plant-step+readings", None)

@@ -340,6 +340,19 @@ def test_sharded_equals_unsharded(unsharded, sharded_csv):
     assert not np.any(a["failed"])
 
 
+def test_the_model_passed_equals_the_model_folded_in(unsharded, tmp_path, monkeypatch):
+    # a GPU's default (attempt 21): the plant's model replicated on the mesh and passed to
+    # the rollout instead of folded into it; the same trials to rounding
+    from maic_jax import rollout
+
+    monkeypatch.setattr(rollout, "fold_model_default", lambda: False)
+    table = rollout_sweep(str(tmp_path / "passed.csv"))
+    ref = unsharded[1]
+    assert list(table) == list(ref)
+    for k in ref:
+        np.testing.assert_allclose(table[k], ref[k], rtol=1e-12, atol=1e-14, err_msg=k)
+
+
 def test_failed_arm_is_masked(unsharded, tmp_path):
     table = rollout_sweep(str(tmp_path / "nan.csv"), nan_trial=3)
     ref = unsharded[1]
