@@ -29,8 +29,9 @@ def run_meta(command: str) -> dict:
 
 def _wait(carry):
     """Block until ``carry`` is computed. A single array waits through its own method:
-    ``jax.block_until_ready`` flattens its argument as a pytree first, which cost 6 us a call
-    on the 2-core CPU (21 against 15 us for a jitted ``x + 1``), a third of the floor."""
+    ``jax.block_until_ready`` flattens its argument as a pytree first, which cost 6-8 us a
+    call on the 2-core CPU (``dispatch_floor_pytree_wait`` against ``dispatch_floor`` in
+    bench/step_latency.py), a third of the floor."""
     if isinstance(carry, jax.Array):
         return carry.block_until_ready()
     return jax.block_until_ready(carry)

@@ -1,6 +1,6 @@
 """A controller step packed for a real-time loop: one state vector in, one readings vector in.
 
-A jitted call from Python costs a fixed dispatch (about 28 us on the 2-core CPU for
+A jitted call from Python costs a fixed dispatch (about 18 us on the 2-core CPU for
 ``x + 1``) plus a cost for every array that crosses the call: the AIC's ``step`` takes its
 params, state, readings and goal as pytrees (a dozen buffers) and costs about twice the
 floor. Packing cuts that to two buffers in and two out::
