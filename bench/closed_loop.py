@@ -87,7 +87,9 @@ def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str 
     stop_failed = plant_kind == "sweep"
     zero = jnp.zeros((panda.N_JOINTS,), dtype)
 
-    def run(keys, dists):  # the model closed over: constants, as the rollouts run it
+    # the model closed over, as constants: as a CPU's rollouts run it; a GPU's pass it
+    # (attempt 21), so a GPU's split compares these with the ``+model-folded`` cases
+    def run(keys, dists):
         def one(key, dist):
             # distinct starts: arms that did not depend on the batched input would be
             # computed once by vmap

@@ -346,6 +346,8 @@ def test_the_model_passed_equals_the_model_folded_in(unsharded, tmp_path, monkey
     from maic_jax import rollout
 
     monkeypatch.setattr(rollout, "fold_model_default", lambda: False)
+    pb = sweep.make_problem("aic", "vanilla", quick=True, duration_s=DURATION, seed=0)
+    assert sweep._plant_model(pb, sweep.device_mesh()) is not None  # the path under test
     table = rollout_sweep(str(tmp_path / "passed.csv"))
     ref = unsharded[1]
     assert list(table) == list(ref)
