@@ -87,6 +87,18 @@ def _case(ctrl):
     return params, obs, Goal(q=gq, ee=g_ee, image=g_image)
 
 
+def _host_io(packed_call, y_host: np.ndarray):
+    """``x -> x'`` of a packed-convention call ``packed_call(x, y) -> (x', out)`` as a robot's
+    loop makes it: ``y`` handed in as a numpy vector, ``out`` read back into numpy."""
+
+    def call(x):
+        x, out = packed_call(x, y_host)
+        np.asarray(out)  # what goes to the robot
+        return x
+
+    return call
+
+
 def _time_packed(ctrl, params, obs: Obs, goal: Goal, n: int, warm: int) -> dict:
     """Packed for a real loop (maic_jax.realtime): one state vector, one readings vector.
 
@@ -95,16 +107,9 @@ def _time_packed(ctrl, params, obs: Obs, goal: Goal, n: int, warm: int) -> dict:
     numpy vector (as they come from its driver) and the torque read back into numpy."""
     rt = realtime.make_packed_step(ctrl, params, obs, goal)
     y = rt.pack(obs, goal)
-    y_host = np.asarray(y)
-
-    def host_io(x):
-        x, tau = rt.step(x, y_host)
-        np.asarray(tau)  # the torque that goes to the robot
-        return x
-
     return {
         "step_packed": time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm),
-        "step_packed_host_io": time_calls(host_io, rt.x0, n, warm),
+        "step_packed_host_io": time_calls(_host_io(rt.step, np.asarray(y)), rt.x0, n, warm),
     }
 
 
@@ -199,14 +204,7 @@ def run(quick: bool = False) -> dict:
         floor21 = jax.jit(lambda v, w: v + w[:7])
         baseline_one_out = time_calls(lambda v: floor21(v, w), x, n, warm)
         # and with the readings from numpy and the "torque" back into numpy (a robot's loop)
-        w_host = np.zeros(21)
-
-        def floor_host_io(v):
-            v, u = floor2(v, w_host)
-            np.asarray(u)
-            return v
-
-        baseline_host_io = time_calls(floor_host_io, x, n, warm)
+        baseline_host_io = time_calls(_host_io(floor2, np.zeros(21)), x, n, warm)
     results = {}
     for name in controllers.names():
         try:
@@ -219,9 +217,8 @@ def run(quick: bool = False) -> dict:
         for k, v in sync_packed(ok, n, warm).items():
             if "error" in v:
                 results[k]["step_packed_sync"] = v
-                continue
-            results[k]["step_packed_sync"] = v["step_packed"]
-            results[k]["step_packed_host_io_sync"] = v["step_packed_host_io"]
+            else:  # step_packed_sync, step_packed_host_io_sync
+                results[k].update({f"{row}_sync": t for row, t in v.items()})
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),

@@ -395,7 +395,9 @@ def model_arg(plant: plant_lib.Plant, fold: bool | None = None) -> Any:
     """The runner's ``model`` argument that runs ``plant.model``: None (folded in as
     constants) where ``fold``, else the model itself (passed as an argument); ``fold=None``
     takes :func:`fold_model_default`."""
-    return None if (fold_model_default() if fold is None else fold) else plant.model
+    if fold is None:
+        fold = fold_model_default()
+    return None if fold else plant.model
 
 
 def run(
