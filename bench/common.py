@@ -27,26 +27,29 @@ def run_meta(command: str) -> dict:
     }
 
 
-def _wait(carry):
-    """Block until ``carry`` is computed. A single array waits through its own method:
-    ``jax.block_until_ready`` flattens its argument as a pytree first, which cost 6-8 us a
-    call on the 2-core CPU (``dispatch_floor_pytree_wait`` against ``dispatch_floor`` in
-    bench/step_latency.py), a third of the floor."""
-    if isinstance(carry, jax.Array):
-        return carry.block_until_ready()
-    return jax.block_until_ready(carry)
-
-
 def time_calls(fn, carry, n: int, warm: int) -> dict:
     """Latency of ``carry = fn(carry)`` (state fed back, as in a loop): ``warm`` untimed calls,
-    then ``n`` calls each waited for (:func:`_wait`) and timed with ``time.perf_counter``; us."""
-    for _ in range(warm):
-        carry = _wait(fn(carry))
+    then ``n`` calls each waited for and timed with ``time.perf_counter``; us.
+
+    A single array is waited for through its own ``block_until_ready()``, a pytree through
+    ``jax.block_until_ready``, which flattens it first: 6-8 us a call on the 2-core CPU
+    (``dispatch_floor_pytree_wait`` against ``dispatch_floor`` in bench/step_latency.py). The
+    choice is made once, from the warm calls' result: an ``isinstance(c, jax.Array)`` check
+    inside the timed loop cost another 2.5 us a call (session 9), a sixth of the floor."""
+    for _ in range(max(warm, 1)):
+        carry = jax.block_until_ready(fn(carry))
     ts = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        carry = _wait(fn(carry))
-        ts[i] = time.perf_counter() - t0
+    clock = time.perf_counter
+    if isinstance(carry, jax.Array):
+        for i in range(n):
+            t0 = clock()
+            carry = fn(carry).block_until_ready()
+            ts[i] = clock() - t0
+    else:
+        for i in range(n):
+            t0 = clock()
+            carry = jax.block_until_ready(fn(carry))
+            ts[i] = clock() - t0
     us = ts * 1e6
     return {
         "median_us": float(np.median(us)),

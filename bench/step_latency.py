@@ -29,12 +29,19 @@ no Python call per step).
 ``step_packed_host_io``: the packed step as a robot's loop calls it, readings in from a numpy
 vector and the torque read back into numpy, against ``dispatch_floor_packed_host_io`` (the
 same I/O around a trivial body).
-``step_packed_sync`` / ``step_packed_host_io_sync``: the same with synchronous CPU dispatch,
-in a child process (CPU only).
+``step_tick``: the packed step in the one-output layout (``PackedStep.tick``: the torque at
+the end of the state vector, the state donated), against ``dispatch_floor_tick`` (the same
+two in, one out, donated, around a trivial body); ``step_tick_host_io``: the tick with the
+readings from numpy and the torque read back through ``PackedStep.torque``, against
+``dispatch_floor_tick_host_io``.
+``step_packed_sync`` / ``step_packed_host_io_sync`` / ``step_tick_sync`` /
+``step_tick_host_io_sync``: the same with synchronous CPU dispatch, in a child process (CPU
+only).
 The figures are wall-clock on a shared machine:
 compare them only within one run.
 
-Target (issue 3): AIC and uAIC median <= 20 us.
+Target (issue 3): AIC and uAIC median <= 20 us, checked against ``step_tick`` (the layout
+a real loop uses; ``target_row`` names it).
 """
 
 from __future__ import annotations
@@ -99,17 +106,36 @@ def _host_io(packed_call, y_host: np.ndarray):
     return call
 
 
+def _tick_host_io(tick, torque, y_host: np.ndarray):
+    """``z -> z'`` of a tick ``tick(z, y) -> z'`` as a robot's loop makes it: ``y`` from numpy,
+    the torque read back through ``torque(z')`` (kept until the next call, as a loop that
+    sends it would)."""
+    sent = None
+
+    def call(z):
+        nonlocal sent
+        z = tick(z, y_host)
+        sent = torque(z)  # noqa: F841  (what goes to the robot)
+        return z
+
+    return call
+
+
 def _time_packed(ctrl, params, obs: Obs, goal: Goal, n: int, warm: int) -> dict:
     """Packed for a real loop (maic_jax.realtime): one state vector, one readings vector.
 
     ``step_packed``: the readings already on the device, the state waited for.
     ``step_packed_host_io``: what a loop around a robot pays, the readings handed in as a
-    numpy vector (as they come from its driver) and the torque read back into numpy."""
+    numpy vector (as they come from its driver) and the torque read back into numpy.
+    ``step_tick`` / ``step_tick_host_io``: the same in the one-output, state-donated layout."""
     rt = realtime.make_packed_step(ctrl, params, obs, goal)
     y = rt.pack(obs, goal)
+    y_host = np.asarray(y)
     return {
         "step_packed": time_calls(lambda x: rt.step(x, y)[0], rt.x0, n, warm),
-        "step_packed_host_io": time_calls(_host_io(rt.step, np.asarray(y)), rt.x0, n, warm),
+        "step_packed_host_io": time_calls(_host_io(rt.step, y_host), rt.x0, n, warm),
+        "step_tick": time_calls(lambda z: rt.tick(z, y), rt.z0, n, warm),
+        "step_tick_host_io": time_calls(_tick_host_io(rt.tick, rt.torque, y_host), rt.z0, n, warm),
     }
 
 
@@ -154,12 +180,13 @@ def measure(name: str, n: int, warm: int) -> dict:
             )
     if name in TARGET_US:
         out["target_us"] = TARGET_US[name]
-        out["meets_target"] = out["step"]["median_us"] <= TARGET_US[name]
+        out["target_row"] = "step_tick"
+        out["meets_target"] = out["step_tick"]["median_us"] <= TARGET_US[name]
     return out
 
 
 def packed_latency(name: str, n: int, warm: int) -> dict:
-    """``step_packed`` and ``step_packed_host_io`` alone (what :func:`sync_packed` times in a
+    """The packed rows of :func:`_time_packed` alone (what :func:`sync_packed` times in a
     child process)."""
     ctrl = controllers.get(name)
     with jax.default_device(_timing_device()):
@@ -205,6 +232,12 @@ def run(quick: bool = False) -> dict:
         baseline_one_out = time_calls(lambda v: floor21(v, w), x, n, warm)
         # and with the readings from numpy and the "torque" back into numpy (a robot's loop)
         baseline_host_io = time_calls(_host_io(floor2, np.zeros(21)), x, n, warm)
+        # the tick's floor: two in, one out, the first donated (PackedStep.tick's convention)
+        floor_tick = jax.jit(lambda v, w: v + w[:7], donate_argnums=0)
+        baseline_tick = time_calls(lambda v: floor_tick(v, w), np.zeros(7), n, warm)
+        baseline_tick_host_io = time_calls(
+            _tick_host_io(floor_tick, np.asarray, np.zeros(21)), np.zeros(7), n, warm
+        )
     results = {}
     for name in controllers.names():
         try:
@@ -217,7 +250,7 @@ def run(quick: bool = False) -> dict:
         for k, v in sync_packed(ok, n, warm).items():
             if "error" in v:
                 results[k]["step_packed_sync"] = v
-            else:  # step_packed_sync, step_packed_host_io_sync
+            else:  # step_packed_sync, step_packed_host_io_sync, step_tick_sync, ...
                 results[k].update({f"{row}_sync": t for row, t in v.items()})
     return {
         "platform": platform.platform(),
@@ -232,6 +265,8 @@ def run(quick: bool = False) -> dict:
         "dispatch_floor_packed": baseline_packed,
         "dispatch_floor_packed_host_io": baseline_host_io,
         "dispatch_floor_two_in_one_out": baseline_one_out,
+        "dispatch_floor_tick": baseline_tick,
+        "dispatch_floor_tick_host_io": baseline_tick_host_io,
         "controllers": results,
     }
 

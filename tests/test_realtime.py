@@ -28,7 +28,8 @@ def test_packed_step_equals_the_pytree_step(name):
     gq = jnp.asarray(panda.GOALS[1])
     goal = Goal(q=gq, ee=_readings(ctrl.senses, gq))
     rt = realtime.make_packed_step(ctrl, params, obs, goal)
-    state, x = ctrl.init(params, obs), rt.x0
+    state, x, z = ctrl.init(params, obs), rt.x0, rt.z0
+    n_state = rt.x0.shape[0]
     step, slow = jax.jit(ctrl.step), jax.jit(ctrl.slow_step) if ctrl.slow_step else None
     for tick in range(4):
         q = q + jnp.asarray(rng.normal(size=7) * 1e-3)
@@ -38,12 +39,32 @@ def test_packed_step_equals_the_pytree_step(name):
         y = rt.pack(o, goal)
         if slow is not None and tick % 2 == 0:
             state, x = slow(params, state, o, goal), rt.slow_step(x, y)
+            z = rt.slow_tick(z, np.asarray(y))  # readings straight from numpy, as a loop has
         state, tau = step(params, state, o, goal)
         x, tau_packed = rt.step(x, y)
+        z = rt.tick(z, np.asarray(y))
         np.testing.assert_allclose(np.asarray(tau_packed), np.asarray(tau), rtol=1e-12, atol=1e-12)
-        for a, b in zip(jax.tree.leaves(rt.unpack_state(x)), jax.tree.leaves(state), strict=True):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
-    assert (rt.slow_step is None) == (ctrl.slow_step is None)
+        np.testing.assert_allclose(rt.torque(z), np.asarray(tau), rtol=1e-12, atol=1e-12)
+        for packed in (x, z[:n_state]):
+            leaves = jax.tree.leaves(rt.unpack_state(packed))
+            for a, b in zip(leaves, jax.tree.leaves(state), strict=True):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+    assert (rt.slow_step is None) == (ctrl.slow_step is None) == (rt.slow_tick is None)
+
+
+def test_the_tick_reuses_its_state_and_leaves_the_initial_vector_alone():
+    ctrl = controllers.get("aic")
+    q = jnp.asarray(panda.HOME)
+    obs, goal = Obs(q=q, dq=jnp.zeros(7)), Goal(q=jnp.asarray(panda.GOALS[0]))
+    rt = realtime.make_packed_step(ctrl, ctrl.default_params(), obs, goal)
+    y = np.asarray(rt.pack(obs, goal))
+    z0 = rt.z0.copy()
+    first = rt.tick(rt.z0, y)
+    np.testing.assert_array_equal(rt.z0, z0)  # numpy: copied in, never donated
+    second = rt.tick(first, y)
+    assert first.is_deleted()  # its buffer went to the result
+    assert np.abs(rt.torque(second)).max() > 0  # the goal differs from home: a torque
+    np.testing.assert_array_equal(np.asarray(rt.tick(rt.z0, y)), np.asarray(rt.tick(rt.z0, y)))
 
 
 def test_packed_step_refuses_readings_of_another_layout():

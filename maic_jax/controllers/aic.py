@@ -168,9 +168,13 @@ def init(params: Params, obs: Obs) -> State:
 
 
 def all_finite(*arrays: Array) -> Array:
-    """() bool: every element of every array is finite (x * 0 is 0 iff x is finite; one
-    fused reduction instead of one per array, which matters for the step's latency)."""
-    return jnp.isfinite(sum(jnp.sum(a * 0) for a in arrays))
+    """() bool: every element of every array is finite (x * 0 is 0 iff x is finite).
+
+    One reduction over the arrays concatenated, so XLA emits one kernel where a sum of
+    per-array reductions gave one each; on the CPU each kernel of a small step costs up to
+    a microsecond of the call (attempt 22 in docs/performance.md)."""
+    flat = jnp.concatenate([jnp.ravel(a) for a in arrays]) if len(arrays) > 1 else arrays[0]
+    return jnp.isfinite(jnp.sum(flat * 0))
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
