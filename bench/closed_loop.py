@@ -79,7 +79,8 @@ def _split_model_suffix(name: str) -> tuple[str, bool | None]:
 
 
 def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str = BARE):
-    """The lowered scan of one of :data:`PLANT_ONLY` at ``batch`` arms and its arguments."""
+    """The lowered scan of one of :data:`PLANT_ONLY` at ``batch`` arms, a function making its
+    arguments, and its ticks."""
     sc = scen.get("vanilla")
     plant = scen.build_plant(sc, limit_constraint=plant_kind == "table")
     model = plant.model
@@ -112,8 +113,10 @@ def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str 
 
         return _Acc(jax.vmap(one)(keys, dists))
 
-    args = _arms(sc, plant, batch, dtype)
-    return jax.jit(run).lower(*args), args, n_steps
+    def make_args():
+        return _arms(sc, plant, batch, dtype)
+
+    return jax.jit(run).lower(*jax.eval_shape(make_args)), make_args, n_steps
 
 
 def _arms(sc: scen.Scenario, plant: plant_lib.Plant, batch: int, dtype) -> tuple:
@@ -128,7 +131,8 @@ class _Acc(NamedTuple):
 
 def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     """The lowered batched rollout of ``name`` at ``batch`` arms on ``plant_kind`` (one of
-    :data:`PLANTS`) and its arguments; one of :data:`PLANT_ONLY` for a plant alone."""
+    :data:`PLANTS`), a function making its arguments, and its ticks; one of
+    :data:`PLANT_ONLY` for a plant alone."""
     if name in PLANT_ONLY:
         return prepare_bare(batch, n_steps, plant_kind, name)
     base, fold = _split_model_suffix(name)
@@ -140,12 +144,18 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     camera = experiments._camera_for(ctrl, plant)
     tm = rollout.timing(sc, plant.dt, n_steps * plant.dt, block=ctrl.slow_every)
     params = ctrl.default_params()
-    keys, dists = _arms(sc, plant, batch, dtype)
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
     runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant)
     model = rollout.model_arg(plant, fold)  # None: folded in as constants
-    args = (params, dists, keys, model, goals, jnp.asarray(sc.start, dtype))
-    return runner.lower(*args), args, tm.n_steps
+    start = jnp.asarray(sc.start, dtype)
+
+    def make_args():
+        keys, dists = _arms(sc, plant, batch, dtype)
+        return params, dists, keys, model, goals, start
+
+    # lowered from shapes: the arms' arrays are made only when the case runs, so the cases
+    # waiting for their turn hold no device memory (the memory limit is one case's)
+    return runner.lower(*jax.eval_shape(make_args)), make_args, tm.n_steps
 
 
 def hlo_kernels(compiled, n_steps: int) -> dict | None:
@@ -254,10 +264,10 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
             if name == "maic-vae" and not chosen and b > (1024 if gpu else 16):
                 continue
             cases += [(name, b, p) for p in plants]
-    lowered, args, steps = {}, {}, {}
+    lowered, make_args, steps = {}, {}, {}
     for case in cases:
         try:
-            lowered[case], args[case], steps[case] = prepare(case[0], case[1], n_steps, case[2])
+            lowered[case], make_args[case], steps[case] = prepare(*case[:2], n_steps, case[2])
         except Exception as e:  # a missing model
             errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
     # CPU: compile one at a time, just before use (the 2 cores are the measurement)
@@ -271,7 +281,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         try:
             if isinstance(comp, Exception):
                 raise comp
-            r = measure(name, b, comp, args.pop(case), steps[case], c_s, p)
+            r = measure(name, b, comp, make_args.pop(case)(), steps[case], c_s, p)
         except Exception as e:  # out of memory at the top batch sizes
             errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
             failed.add((name, p))
