@@ -13,7 +13,7 @@ and the *tick* to two in and one out, with the state's buffer reused for the res
 
     z  = [ravel(state), tau]                 (n_state + 7,)  the last torque at the end
     z' = packed.tick(z, y)                   z donated: XLA writes z' into z's buffer
-    tau = packed.torque(z')                  numpy view of z'[n_state:]
+    tau = packed.torque(z')                  numpy copy of z'[n_state:]
 
 Each buffer that crosses a call costs about 2 us on the CPU, an output more than an input,
 and donating the state saves the output's allocation (about 2 us): ``tick`` ran the AIC
@@ -61,7 +61,7 @@ class PackedStep(NamedTuple):
     z0: np.ndarray  # (n_state + 7,) the tick's initial vector: x0 and a zero torque
     tick: Callable[[Array, Array], Array]  # (z, y) -> z', jitted, z donated
     slow_tick: Callable[[Array, Array], Array] | None  # (z, y) -> z' (torque kept), z donated
-    torque: Callable[[Array], np.ndarray]  # z -> tau (7,), a numpy view of z[n_state:]
+    torque: Callable[[Array], np.ndarray]  # z -> tau (7,), a numpy copy of z[n_state:]
 
 
 def make_packed_step(controller: Controller, params: Any, obs: Obs, goal: Goal) -> PackedStep:
@@ -103,7 +103,9 @@ def make_packed_step(controller: Controller, params: Any, obs: Obs, goal: Goal) 
     z0.flags.writeable = False
 
     def torque(z) -> np.ndarray:
-        return np.asarray(z)[n_state:]
+        # a copy: a numpy view kept alive (the torque being sent) would pin z's buffer, and
+        # the next tick would then allocate instead of reusing it
+        return np.asarray(z)[n_state:].copy()
 
     slow = controller.slow_step
     packed_slow = slow_tick = None

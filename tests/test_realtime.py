@@ -61,8 +61,11 @@ def test_the_tick_reuses_its_state_and_leaves_the_initial_vector_alone():
     z0 = rt.z0.copy()
     first = rt.tick(rt.z0, y)
     np.testing.assert_array_equal(rt.z0, z0)  # numpy: copied in, never donated
+    expected = np.array(first)[-7:]
+    sent = rt.torque(first)  # held while the next tick runs, as a loop sending it does
     second = rt.tick(first, y)
-    assert first.is_deleted()  # its buffer went to the result
+    assert first.is_deleted()  # its buffer went to the result: the torque is a copy
+    np.testing.assert_array_equal(sent, expected)
     assert np.abs(rt.torque(second)).max() > 0  # the goal differs from home: a torque
     np.testing.assert_array_equal(np.asarray(rt.tick(rt.z0, y)), np.asarray(rt.tick(rt.z0, y)))
 
