@@ -211,17 +211,21 @@ def _compile(low) -> tuple:
 
 
 def _compile_all(lowered: dict) -> dict:
-    """{case: :func:`_compile` of it}, in threads, several at once. For a GPU host: the XLA
-    compiles (CPU work, tens of seconds each for an MJX rollout) are most of a time-boxed
-    device call, and the host has many idle cores. Tracing stays in the main thread
-    (``lower``), only ``compile`` is threaded."""
+    """{case: a future of :func:`_compile` of it}, compiled in threads, several at once. For
+    a GPU host: the XLA compiles (CPU work, tens of seconds each for an MJX rollout) are most
+    of a time-boxed device call, and the host has many idle cores. Tracing stays in the main
+    thread (``lower``), only ``compile`` is threaded. Nothing waits for all of them: each
+    case runs as soon as its own compile ends (:func:`_compiled_in_turn`), where session
+    9's H200 call waited for all six (one past the memory limit, slow in
+    rematerialization) and its time box ended with no row."""
     import os
     from concurrent.futures import ThreadPoolExecutor
 
     workers = max(1, min(len(lowered), (os.cpu_count() or 2) // 2))
-    with ThreadPoolExecutor(max_workers=workers) as ex:
-        futs = {k: ex.submit(_compile, v) for k, v in lowered.items()}
-        return {k: f.result() for k, f in futs.items()}
+    ex = ThreadPoolExecutor(max_workers=workers)
+    futs = {k: ex.submit(_compile, v) for k, v in lowered.items()}
+    ex.shutdown(wait=False)  # queued compiles still run; nothing waits for all of them
+    return futs
 
 
 def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dict:
@@ -229,7 +233,8 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     ``$BENCH_BATCHES`` / ``$BENCH_PLANTS`` (comma lists, for time-boxed device calls) or AIC,
     MAIC-GP, MAIC-VAE at the sizes below, on the table's plant; ``$BENCH_STEPS`` ticks per
     rollout (default 1000). Sizes asked for are all run (a size that runs out of memory is
-    reported in ``errors``, and larger ones of that case are skipped); the default sizes cap
+    reported in ``errors``, and larger ones of that case are not run, and say so there); the
+    default sizes cap
     MAIC-VAE's image batch. Each row's ratio is against the baseline on the same plant's C
     model, measured in the same run."""
     import os
@@ -270,27 +275,44 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
             lowered[case], make_args[case], steps[case] = prepare(*case[:2], n_steps, case[2])
         except Exception as e:  # a missing model
             errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
-    # CPU: compile one at a time, just before use (the 2 cores are the measurement)
-    compiled = _compile_all(lowered) if gpu else {}
-    failed = set()
-    for case in lowered:
+    order = {case: i for i, case in enumerate(cases)}  # rows in the cases' order, as asked
+    failed = {}  # (name, plant) -> the smallest batch that failed
+    for case, (comp, c_s) in _compiled_in_turn(lowered, gpu):
         name, b, p = case
-        if (name, p) in failed:  # out of memory at a smaller size: larger ones fail too
+        if b > failed.get((name, p), b):  # out of memory at a smaller size: this one would too
+            errors[_case_name(case)] = f"not run: {name} failed at {failed[(name, p)]} arms"
             continue
-        comp, c_s = compiled[case] if gpu else _compile(lowered[case])
         try:
             if isinstance(comp, Exception):
                 raise comp
             r = measure(name, b, comp, make_args.pop(case)(), steps[case], c_s, p)
         except Exception as e:  # out of memory at the top batch sizes
             errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
-            failed.add((name, p))
+            failed[(name, p)] = min(b, failed.get((name, p), b))
             continue
         r["compile_parallel"] = gpu
         r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]
         rows.append(r)
+        rows.sort(key=lambda r: order[(r["controller"], r["batch"], r["plant"])])
         save_partial("closed_loop", _result(rows, bases, errors, n_steps))
     return _result(rows, bases, errors, n_steps)
+
+
+def _compiled_in_turn(lowered: dict, gpu: bool):
+    """Yield (case, (compiled or exception, seconds)). CPU: one at a time in the cases'
+    order, each compiled just before use (the 2 cores are the measurement). GPU: compiled
+    in parallel (:func:`_compile_all`), each case yielded as soon as its own compile ends,
+    so a slow compile (a program past the memory limit) holds up no case that is ready."""
+    if not gpu:
+        for case, low in lowered.items():
+            yield case, _compile(low)
+        return
+    from concurrent.futures import as_completed
+
+    futs = _compile_all(lowered)
+    case_of = {f: case for case, f in futs.items()}
+    for f in as_completed(futs.values()):
+        yield case_of[f], f.result()
 
 
 def _case_name(case: tuple) -> str:

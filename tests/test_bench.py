@@ -53,3 +53,37 @@ def test_a_case_name_says_whether_the_model_is_folded_in():
     assert _split_model_suffix("aic+model-arg") == ("aic", False)
     assert _split_model_suffix("maic-gp+model-folded") == ("maic-gp", True)
     assert _split_model_suffix("plant-step+readings") == ("plant-step+readings", None)
+
+
+def test_parallel_compiles_hand_each_case_over_as_soon_as_it_is_compiled(monkeypatch):
+    # a GPU host compiles every case in threads; a slow compile (a program past the memory
+    # limit) must not hold up a case whose compile has ended
+    import os
+    import threading
+
+    import bench.closed_loop as closed_loop
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)  # a GPU host's cores: several workers
+
+    release = threading.Event()
+
+    class Lowered:
+        def __init__(self, name, wait):
+            self.name, self.wait = name, wait
+
+        def compile(self):
+            if self.wait:
+                assert release.wait(30), "the slow compile was never released"
+            if self.name == "bad":
+                raise MemoryError("out of memory")
+            return self.name
+
+    lowered = {"slow": Lowered("slow", True), "fast": Lowered("fast", False)}
+    turns = closed_loop._compiled_in_turn(lowered, gpu=True)
+    case, (comp, _) = next(turns)  # returns while "slow" is still compiling
+    assert (case, comp) == ("fast", "fast")
+    release.set()
+    assert [(c, r[0]) for c, r in turns] == [("slow", "slow")]
+    # a failed compile comes back as its exception, for the caller to report
+    cpu = list(closed_loop._compiled_in_turn({"bad": Lowered("bad", False)}, gpu=False))
+    assert isinstance(cpu[0][1][0], MemoryError)
