@@ -234,9 +234,8 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     MAIC-GP, MAIC-VAE at the sizes below, on the table's plant; ``$BENCH_STEPS`` ticks per
     rollout (default 1000). Sizes asked for are all run (a size that runs out of memory is
     reported in ``errors``, and larger ones of that case are not run, and say so there); the
-    default sizes cap
-    MAIC-VAE's image batch. Each row's ratio is against the baseline on the same plant's C
-    model, measured in the same run."""
+    default sizes cap MAIC-VAE's image batch. Each row's ratio is against the baseline on the
+    same plant's C model, measured in the same run."""
     import os
 
     gpu = jax.default_backend() != "cpu"
@@ -293,7 +292,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         r["compile_parallel"] = gpu
         r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]
         rows.append(r)
-        rows.sort(key=lambda r: order[(r["controller"], r["batch"], r["plant"])])
+        rows.sort(key=lambda row: order[(row["controller"], row["batch"], row["plant"])])
         save_partial("closed_loop", _result(rows, bases, errors, n_steps))
     return _result(rows, bases, errors, n_steps)
 
@@ -302,7 +301,9 @@ def _compiled_in_turn(lowered: dict, gpu: bool):
     """Yield (case, (compiled or exception, seconds)). CPU: one at a time in the cases'
     order, each compiled just before use (the 2 cores are the measurement). GPU: compiled
     in parallel (:func:`_compile_all`), each case yielded as soon as its own compile ends,
-    so a slow compile (a program past the memory limit) holds up no case that is ready."""
+    so a slow compile (a program past the memory limit) holds up no case that is ready. A
+    GPU case may then run while others compile on the host's CPU; its rollout is one
+    dispatch of a scan, so the busy host costs it little."""
     if not gpu:
         for case, low in lowered.items():
             yield case, _compile(low)
