@@ -93,12 +93,13 @@ def make_packed_step(controller: Controller, params: Any, obs: Obs, goal: Goal) 
         state, tau = controller.step(params, unravel_state(x), o, g)
         return ravel_pytree(state)[0], tau
 
+    n_state = x0.shape[0]
+
     def tick(z, y):
         # the state and the torque out as one buffer: one output crosses the call, not two
         x, tau = step(z[:n_state], y)
         return jnp.concatenate([x, tau])
 
-    n_state = x0.shape[0]
     z0 = np.concatenate([np.asarray(x0), np.zeros(7, x0.dtype)])
     z0.flags.writeable = False
 

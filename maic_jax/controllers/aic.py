@@ -173,7 +173,7 @@ def all_finite(*arrays: Array) -> Array:
     One reduction over the arrays concatenated, so XLA emits one kernel where a sum of
     per-array reductions gave one each; on the CPU each kernel of a small step costs up to
     a microsecond of the call (attempt 22 in docs/performance.md)."""
-    flat = jnp.concatenate([jnp.ravel(a) for a in arrays]) if len(arrays) > 1 else arrays[0]
+    flat = jnp.concatenate([jnp.ravel(a) for a in arrays])
     return jnp.isfinite(jnp.sum(flat * 0))
 
 
