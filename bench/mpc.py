@@ -12,6 +12,11 @@
   the MPC's own share of a table run per arm, before the plant's 80,000 ticks.
 - ``cpu_ms_*``: process CPU time per call (all threads): less sensitive than wall time to
   other jobs on a shared machine (a single arm runs on about one core).
+- ``single_lapack`` / ``batched_lapack``: the same plans with the 7 x 7 Cholesky factors and
+  solves done by ``jax.scipy.linalg`` (LAPACK / cuSOLVER custom calls) instead of
+  :mod:`maic_jax.small_linalg` (attempt 23 in docs/performance.md). On the CPU the batched
+  LAPACK variant stops at 16 arms: with jaxlib 0.10 a batch of 32 or more deadlocks XLA's
+  thread pool, the reason small_linalg exists.
 - Baseline in the same run, why the model is our own rigid-body code: one forward-dynamics
   call through MJX (:func:`maic_jax.dynamics.forward_dynamics`) vs the serial-chain
   Newton-Euler (:func:`maic_jax.dynamics.chain_forward_dynamics`), jitted, single call.
@@ -21,6 +26,7 @@ Wall-clock on a shared machine: compare figures only within one run.
 
 from __future__ import annotations
 
+import contextlib
 import platform
 import time
 
@@ -33,7 +39,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from maic_jax import dynamics, panda  # noqa: E402
+from maic_jax import dynamics, panda, small_linalg  # noqa: E402
 from maic_jax.controllers import mpc  # noqa: E402
 from maic_jax.types import Goal, Obs  # noqa: E402
 
@@ -48,8 +54,23 @@ def _stats(ts: np.ndarray) -> dict:
     }
 
 
+@contextlib.contextmanager
+def _lapack_linalg():
+    """Trace with jax.scipy's Cholesky factor and solve in place of maic_jax.small_linalg
+    (the solver and the dynamics look the functions up on the module at trace time)."""
+    saved = small_linalg.cholesky, small_linalg.cho_solve
+    small_linalg.cholesky = lambda a: jax.scipy.linalg.cho_factor(a, lower=True)[0]
+    small_linalg.cho_solve = lambda c, b: jax.scipy.linalg.cho_solve((c, True), b)
+    try:
+        yield
+    finally:
+        small_linalg.cholesky, small_linalg.cho_solve = saved
+
+
 def _single(params, n: int, dtype) -> dict:
-    plan = jax.jit(mpc.slow_step)
+    # a new function each call: jax.jit(mpc.slow_step) twice would share one trace, and the
+    # second (inside _lapack_linalg) would time the first's program
+    plan = jax.jit(lambda p, s, o, g: mpc.slow_step(p, s, o, g))
     move = jax.jit(lambda x, tau: mpc.rk2(x, tau, params.h))
     q = jnp.asarray(panda.HOME, dtype)
     x = jnp.concatenate([q, jnp.zeros_like(q)])
@@ -133,12 +154,13 @@ def run(quick: bool = False) -> dict:
     params = mpc.default_params()
     n = 20 if quick else 100
     gpu = jax.default_backend() != "cpu"
-    # CPU stops at 16 arms: with jaxlib 0.10.2 on the 2-core machine a vmapped plan of 32 or
-    # more arms never returns from its first execution (CPU time stops, the main thread waits
-    # in block_until_ready; float32 and synchronous dispatch too; pinned to one core with
-    # `taskset -c 0` it runs: a thread-pool deadlock?). Reproduce: `python bench/mpc.py --batch 32`.
-    sizes = (1, 8) if quick else ((1, 8, 64, 1024, 8192) if gpu else (1, 8, 16))
+    sizes = (1, 8) if quick else ((1, 8, 64, 1024, 8192) if gpu else (1, 8, 16, 64, 256))
+    # the LAPACK variant on the CPU: at most 16 arms (32 deadlock with jaxlib 0.10, above)
+    lapack_sizes = tuple(b for b in sizes if gpu or b <= 16)
     single = _single(params, n, dtype)
+    with _lapack_linalg():
+        single_lapack = _single(params, n, dtype)
+        batched_lapack = _batched(params, lapack_sizes, max(5, n // 4), dtype)
     return {
         "platform": platform.platform(),
         "backend": jax.default_backend(),
@@ -150,6 +172,9 @@ def run(quick: bool = False) -> dict:
         "single": single,
         "protocol_s_per_arm": 800 * single["median_ms"] * 1e-3,
         "batched": _batched(params, sizes, max(5, n // 4), dtype),
+        "single_lapack": single_lapack,
+        "batched_lapack": batched_lapack,
+        "single_speedup_vs_lapack": single_lapack["median_ms"] / single["median_ms"],
         "baseline_forward_dynamics": _fd_baseline(200, dtype),
     }
 
@@ -158,9 +183,11 @@ if __name__ == "__main__":
     import json
     import sys
 
-    if "--batch" in sys.argv:  # one batched plan of B arms (the CPU hang above), then exit
+    if "--batch" in sys.argv:  # one batched plan of B arms, then exit (--lapack: jax.scipy's
+        # factor and solve; with jaxlib 0.10 on a 2-core CPU, 32 arms or more never return)
         b = int(sys.argv[sys.argv.index("--batch") + 1])
         print(f"one plan of {b} arms ...", flush=True)
-        print(json.dumps(_batched(mpc.default_params(), (b,), 1, precision.float_dtype())))
+        with _lapack_linalg() if "--lapack" in sys.argv else contextlib.nullcontext():
+            print(json.dumps(_batched(mpc.default_params(), (b,), 1, precision.float_dtype())))
     else:
         print(json.dumps(run(quick=True), indent=2))

@@ -121,6 +121,12 @@ def _tick_host_io(tick, torque, y_host: np.ndarray):
     return call
 
 
+def _copy_to_host(v: jax.Array) -> np.ndarray:
+    """A numpy copy, as ``PackedStep.torque`` makes: a view kept alive would pin the buffer
+    and JAX would then skip the donation of the next tick silently."""
+    return np.asarray(v).copy()
+
+
 def _time_packed(ctrl, params, obs: Obs, goal: Goal, n: int, warm: int) -> dict:
     """Packed for a real loop (maic_jax.realtime): one state vector, one readings vector.
 
@@ -236,7 +242,7 @@ def run(quick: bool = False) -> dict:
         floor_tick = jax.jit(lambda v, w: v + w[:7], donate_argnums=0)
         baseline_tick = time_calls(lambda v: floor_tick(v, w), np.zeros(7), n, warm)
         baseline_tick_host_io = time_calls(
-            _tick_host_io(floor_tick, np.asarray, np.zeros(21)), np.zeros(7), n, warm
+            _tick_host_io(floor_tick, _copy_to_host, np.zeros(21)), np.zeros(7), n, warm
         )
     results = {}
     for name in controllers.names():

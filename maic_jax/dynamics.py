@@ -18,7 +18,7 @@ import numpy as np
 from jaxtyping import Array, Float
 from mujoco import mjx
 
-from maic_jax import panda
+from maic_jax import panda, small_linalg
 
 
 @functools.lru_cache(maxsize=4)
@@ -270,8 +270,8 @@ def chain_forward_dynamics(
     m = _mass(chain, q.dtype, jv, jw, inertia)
     c = _bias(chain, dq, a, o, x, inertia, jv, jw, lower)
     passive = jnp.asarray(chain.damping, q.dtype) * dq
-    fac = jax.scipy.linalg.cho_factor(m, lower=True)  # M is symmetric positive definite
-    return jax.scipy.linalg.cho_solve(fac, tau - c - passive)
+    chol = small_linalg.cholesky(m)  # M is symmetric positive definite
+    return small_linalg.cho_solve(chol, tau - c - passive)
 
 
 def chain_forward_dynamics_jacobians(
@@ -297,8 +297,7 @@ def chain_forward_dynamics_jacobians(
     jv, jw, lower = _jacobians(a, o, x, dt)
     m = _mass(chain, dt, jv, jw, inertia)
     bias = lambda v: _bias(chain, v, a, o, x, inertia, jv, jw, lower)
-    fac = jax.scipy.linalg.cho_factor(m, lower=True)
-    m_inv = jax.scipy.linalg.cho_solve(fac, jnp.eye(q.shape[0], dtype=dt))
+    m_inv = small_linalg.cho_solve(small_linalg.cholesky(m), jnp.eye(q.shape[0], dtype=dt))
     ddq = m_inv @ (tau - bias(dq) - damping * dq)
 
     id_q = jax.jacfwd(lambda qq: chain_inverse_dynamics(chain, qq, dq, ddq))(q)

@@ -52,6 +52,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from maic_jax import small_linalg
+
 Dynamics = Callable[[Array, Array], Array]  # (x (n,), u (m,)) -> x_next (n,)
 StageCost = Callable[[Array, Array], Array]  # (x (n,), u (m,)) -> ()
 FinalCost = Callable[[Array], Array]  # x (n,) -> ()
@@ -107,18 +109,18 @@ def box_qp(
     def factor(free):
         both = free[:, None] & free[None, :]
         hm = jnp.where(both, h, 0.0) + jnp.where(free, 0.0, 1.0) * eye
-        return jax.scipy.linalg.cho_factor(hm, lower=True)
+        return small_linalg.cholesky(hm)
 
     free = jnp.ones((m,), bool)
     c = factor(free)
-    d = jnp.clip(jax.scipy.linalg.cho_solve(c, -g), lo, hi)
+    d = jnp.clip(small_linalg.cho_solve(c, -g), lo, hi)
     for _ in range(n_pass):
         grad = g + h @ d
         free = ~(((d <= lo) & (grad > 0)) | ((d >= hi) & (grad < 0)))
         c = factor(free)
         rhs = jnp.where(free, -(g + h @ jnp.where(free, 0.0, d)), d)
-        d = jnp.clip(jax.scipy.linalg.cho_solve(c, rhs), lo, hi)
-    return d, free, c[0]
+        d = jnp.clip(small_linalg.cho_solve(c, rhs), lo, hi)
+    return d, free, c
 
 
 def _backward(cost, lf, x, u, u_lo, u_hi, linearize, mu, n_qp):
@@ -142,7 +144,7 @@ def _backward(cost, lf, x, u, u_lo, u_hi, linearize, mu, n_qp):
         qux = lux + b.T @ vxx @ a
         quu = 0.5 * (quu + quu.T)
         kff, free, chol = box_qp(quu, qu, lo - uk, hi - uk, n_qp)
-        kfb = jax.scipy.linalg.cho_solve((chol, True), jnp.where(free[:, None], -qux, 0.0))
+        kfb = small_linalg.cho_solve(chol, jnp.where(free[:, None], -qux, 0.0))
         vx = qx + kfb.T @ quu @ kff + kfb.T @ qu + qux.T @ kff
         vxx = qxx + kfb.T @ quu @ kfb + kfb.T @ qux + qux.T @ kfb
         vxx = 0.5 * (vxx + vxx.T)
