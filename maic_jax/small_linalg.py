@@ -24,7 +24,7 @@ each row from the full product with the part not yet solved still zero. The loop
 ``lax.fori_loop`` over one uniform body: unrolled at trace time they compiled the MPC's
 plan 5 s slower on the CPU (14.0 s against 11.2 s, 64 arms 19.4 against 14.4 s) for a 5%
 faster batched plan (a probe of session 10; 9.6 s with jax.scipy). The full products do
-twice the multiply-adds of the triangular ones, which for n = 7 is still less than a call.
+twice the multiply-adds of the triangular ones: a few hundred for n = 7.
 A matrix that is not positive definite gives NaN from the first failing column on, as
 ``jax.scipy.linalg.cho_factor`` does.
 """
