@@ -121,12 +121,6 @@ def _tick_host_io(tick, torque, y_host: np.ndarray):
     return call
 
 
-def _copy_to_host(v: jax.Array) -> np.ndarray:
-    """A numpy copy, as ``PackedStep.torque`` makes: a view kept alive would pin the buffer
-    and JAX would then skip the donation of the next tick silently."""
-    return np.asarray(v).copy()
-
-
 def _time_packed(ctrl, params, obs: Obs, goal: Goal, n: int, warm: int) -> dict:
     """Packed for a real loop (maic_jax.realtime): one state vector, one readings vector.
 
@@ -241,8 +235,10 @@ def run(quick: bool = False) -> dict:
         # the tick's floor: two in, one out, the first donated (PackedStep.tick's convention)
         floor_tick = jax.jit(lambda v, w: v + w[:7], donate_argnums=0)
         baseline_tick = time_calls(lambda v: floor_tick(v, w), np.zeros(7), n, warm)
+        # read back as a copy (np.array), as PackedStep.torque does: a np.asarray view kept
+        # alive would pin the buffer, and JAX would skip the next call's donation silently
         baseline_tick_host_io = time_calls(
-            _tick_host_io(floor_tick, _copy_to_host, np.zeros(21)), np.zeros(7), n, warm
+            _tick_host_io(floor_tick, np.array, np.zeros(21)), np.zeros(7), n, warm
         )
     results = {}
     for name in controllers.names():
