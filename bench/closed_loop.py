@@ -288,6 +288,9 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         except Exception as e:  # out of memory at the top batch sizes
             errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
             failed[(name, p)] = min(b, failed.get((name, p), b))
+            # saved now: an out-of-memory row is the figure a memory-limit call is after,
+            # and a time box may end before any later case finishes
+            save_partial("closed_loop", _result(rows, bases, errors, n_steps))
             continue
         r["compile_parallel"] = gpu
         r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]

@@ -14,8 +14,15 @@ import numpy as np
 
 
 def run_meta(command: str) -> dict:
-    """Where and how a result was measured: the fields every results JSON carries."""
+    """Where and how a result was measured: the fields every results JSON carries, plus
+    the compiler settings that change a figure, where they are not the defaults."""
+    settings = {}
+    if os.environ.get("XLA_FLAGS"):
+        settings["xla_flags"] = os.environ["XLA_FLAGS"]
+    if not jax.config.jax_compiler_enable_remat_pass:  # JAX_COMPILER_ENABLE_REMAT_PASS=false
+        settings["compiler_remat_pass"] = False
     return {
+        **settings,
         "platform": jax.default_backend(),
         "device_kind": jax.devices()[0].device_kind,
         "host": platform.node(),
