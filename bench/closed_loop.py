@@ -280,6 +280,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         name, b, p = case
         if b > failed.get((name, p), b):  # out of memory at a smaller size: this one would too
             errors[_case_name(case)] = f"not run: {name} failed at {failed[(name, p)]} arms"
+            save_partial("closed_loop", _result(rows, bases, errors, n_steps))
             continue
         try:
             if isinstance(comp, Exception):

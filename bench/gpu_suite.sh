@@ -66,6 +66,10 @@ vaeloop)  # MAIC-VAE with in-loop images, batched (compiles in parallel threads)
   BENCH_CONTROLLERS=maic-vae BENCH_BATCHES=${BENCH_BATCHES:-1,256,1024} run "${CLOSED_S:-500}" closed_loop
   ;;
 big|mem)  # plant + AIC at the largest batches (the 1000x target; mem: the memory limit)
+  # mem: XLA's rematerialization pass off, so a program past the card's memory fails at
+  # once (RESOURCE_EXHAUSTED, the row asked for) instead of compiling for minutes (session
+  # 11's H100: AIC at 16.8M and 33.6M arms had not compiled after 160 s, 8.4M took 22 s)
+  [ "$part" = mem ] && export JAX_COMPILER_ENABLE_REMAT_PASS=${JAX_COMPILER_ENABLE_REMAT_PASS:-false}
   BENCH_CONTROLLERS=${BENCH_CONTROLLERS:-aic} BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
     BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
   ;;

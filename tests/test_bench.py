@@ -87,3 +87,25 @@ def test_parallel_compiles_hand_each_case_over_as_soon_as_it_is_compiled(monkeyp
     # a failed compile comes back as its exception, for the caller to report
     cpu = list(closed_loop._compiled_in_turn({"bad": Lowered("bad", False)}, gpu=False))
     assert isinstance(cpu[0][1][0], MemoryError)
+
+
+def test_an_out_of_memory_case_is_saved_at_once(monkeypatch, tmp_path):
+    # a memory-limit call's time box may end before any later case finishes: the failed
+    # case (the figure it is after) must already be in the partial JSON, and a larger size
+    # of the same case is not run
+    import json
+
+    import bench.closed_loop as closed_loop
+
+    def out_of_memory(*args, **kwargs):
+        raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate")
+
+    monkeypatch.setenv("BENCH_STEPS", "5")
+    monkeypatch.setenv("BENCH_PARTIAL_DIR", str(tmp_path))
+    monkeypatch.setattr(closed_loop, "measure", out_of_memory)
+    res = closed_loop.run(quick=True, controllers=("plant-step",), batches=[2, 4], plants=["sweep"])
+    assert res["throughput"] == []
+    assert res["errors"]["plant-step@2@sweep"].startswith("RuntimeError: RESOURCE_EXHAUSTED")
+    assert res["errors"]["plant-step@4@sweep"] == "not run: plant-step failed at 2 arms"
+    (saved,) = tmp_path.glob("closed_loop_partial-*.json")
+    assert json.loads(saved.read_text())["errors"] == res["errors"]
