@@ -280,23 +280,21 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         name, b, p = case
         if b > failed.get((name, p), b):  # out of memory at a smaller size: this one would too
             errors[_case_name(case)] = f"not run: {name} failed at {failed[(name, p)]} arms"
-            save_partial("closed_loop", _result(rows, bases, errors, n_steps))
-            continue
-        try:
-            if isinstance(comp, Exception):
-                raise comp
-            r = measure(name, b, comp, make_args.pop(case)(), steps[case], c_s, p)
-        except Exception as e:  # out of memory at the top batch sizes
-            errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
-            failed[(name, p)] = min(b, failed.get((name, p), b))
-            # saved now: an out-of-memory row is the figure a memory-limit call is after,
-            # and a time box may end before any later case finishes
-            save_partial("closed_loop", _result(rows, bases, errors, n_steps))
-            continue
-        r["compile_parallel"] = gpu
-        r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]
-        rows.append(r)
-        rows.sort(key=lambda row: order[(row["controller"], row["batch"], row["plant"])])
+        else:
+            try:
+                if isinstance(comp, Exception):
+                    raise comp
+                r = measure(name, b, comp, make_args.pop(case)(), steps[case], c_s, p)
+            except Exception as e:  # out of memory at the top batch sizes
+                errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
+                failed[(name, p)] = min(b, failed.get((name, p), b))
+            else:
+                r["compile_parallel"] = gpu
+                r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]
+                rows.append(r)
+                rows.sort(key=lambda row: order[(row["controller"], row["batch"], row["plant"])])
+        # after every case, a row or an error alike: a time box may end before the next one
+        # finishes, and an out-of-memory error is the figure a memory-limit call is after
         save_partial("closed_loop", _result(rows, bases, errors, n_steps))
     return _result(rows, bases, errors, n_steps)
 
