@@ -109,3 +109,36 @@ def test_an_out_of_memory_case_is_saved_at_once(monkeypatch, tmp_path):
     assert res["errors"]["plant-step@4@sweep"] == "not run: plant-step failed at 2 arms"
     (saved,) = tmp_path.glob("closed_loop_partial-*.json")
     assert json.loads(saved.read_text())["errors"] == res["errors"]
+
+
+def test_the_gpu_suite_memory_part_records_its_compiler_settings(tmp_path):
+    # bench/gpu_suite.sh makes the GPU figures on the device machine, where a broken script
+    # costs a device call: its `mem` part, run here on a tiny case, must leave a result
+    # whose metadata says the remat pass and the autotuners were off (attempts 24 and 25)
+    import json
+    import os
+    import subprocess
+    import sys
+    import tarfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "BENCH_STEPS": "3",
+        "BENCH_CONTROLLERS": "plant-step",
+        "BENCH_BATCHES": "2",
+        "BENCH_PLANTS": "sweep",
+        "CLOSED_S": "300",
+        "BENCH_TMP": str(tmp_path / "r"),
+    }
+    env.pop("XLA_FLAGS", None)
+    out = tmp_path / "out"
+    subprocess.run(["bash", "bench/gpu_suite.sh", str(out), "mem"], cwd=root, env=env,
+                   check=True, capture_output=True, timeout=400)  # fmt: skip
+    with tarfile.open(out / "results-mem.tgz") as tar:
+        res = json.load(tar.extractfile("./closed_loop-cpu.json"))
+    assert [r["batch"] for r in res["throughput"]] == [2]
+    assert res["compiler_remat_pass"] is False
+    assert "--xla_gpu_autotune_level=0" in res["xla_flags"]
