@@ -15,7 +15,8 @@ import numpy as np
 
 def run_meta(command: str) -> dict:
     """Where and how a result was measured: the fields every results JSON carries, plus
-    the compiler settings that change a figure, where they are not the defaults."""
+    ``XLA_FLAGS`` where set (it then includes the CPU flag ``maic_jax`` adds on import) and
+    the remat pass where it is off."""
     settings = {}
     if os.environ.get("XLA_FLAGS"):
         settings["xla_flags"] = os.environ["XLA_FLAGS"]

@@ -19,9 +19,8 @@
 #   bench/gpu_suite.sh $OUT a      (carry .whl: mujoco + mujoco-mjx 3.17.0 wheels, see docs/vae.md)
 # JSON lands in /tmp/r ($BENCH_TMP) and is packed into OUT/results-<part>.tgz after every
 # step (the device returns few files, and returns them also when the call is stopped at its
-# limit); modules
-# write their finished rows to <name>_partial-gpu.json as they go (BENCH_PARTIAL_DIR), the
-# log goes to OUT/<part>.log. Unpack into bench/results/ and run `python -m bench --render-only`.
+# limit); modules write their finished rows to <name>_partial-gpu.json as they go
+# (BENCH_PARTIAL_DIR), the log goes to OUT/<part>.log. Unpack into bench/results/ and run `python -m bench --render-only`.
 set -u
 out=${1:?OUT dir}
 part=${2:-a}
@@ -88,17 +87,19 @@ big|mem)  # plant + AIC at the largest batches (the 1000x target; mem: the memor
   # mem: XLA's rematerialization pass off, so a program past the card's memory fails at
   # once (RESOURCE_EXHAUSTED, the row asked for) instead of compiling for minutes (session
   # 11's H100: AIC at 16.8M and 33.6M arms had not compiled after 160 s, 8.4M took 22 s)
-  [ "$part" = mem ] && export JAX_COMPILER_ENABLE_REMAT_PASS=${JAX_COMPILER_ENABLE_REMAT_PASS:-false}
   # mem, attempt 25: XLA:GPU's autotuners off too, unless XLA_FLAGS names one (session 12:
   # compiles past 8.4M arms outlast their box with the remat pass off, and an autotuner is
   # what asks for batch-sized buffers while compiling); the fusion autotuner's flag only
   # where this jaxlib knows it (XLA aborts on an unknown flag)
-  if [ "$part" = mem ] && [[ "${XLA_FLAGS:-}" != *autotune* ]]; then
-    f="--xla_gpu_autotune_level=0 --xla_gpu_experimental_enable_fusion_autotuner=false"
-    XLA_FLAGS="$f" python3 -c "import jax.numpy as j; j.ones(1).block_until_ready()" \
-      > /dev/null 2>&1 || f="--xla_gpu_autotune_level=0"
-    export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$f"
-    echo "XLA_FLAGS=$XLA_FLAGS"
+  if [ "$part" = mem ]; then
+    export JAX_COMPILER_ENABLE_REMAT_PASS=${JAX_COMPILER_ENABLE_REMAT_PASS:-false}
+    if [[ "${XLA_FLAGS:-}" != *autotune* ]]; then
+      f="--xla_gpu_autotune_level=0 --xla_gpu_experimental_enable_fusion_autotuner=false"
+      XLA_FLAGS="$f" python3 -c "import jax.numpy as j; j.ones(1).block_until_ready()" \
+        > /dev/null 2>&1 || f="--xla_gpu_autotune_level=0"
+      export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$f"
+      echo "XLA_FLAGS=$XLA_FLAGS"
+    fi
   fi
   BENCH_CONTROLLERS=${BENCH_CONTROLLERS:-aic} BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
     BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
