@@ -10,6 +10,8 @@
 #   bash bench/gpu_suite.sh OUT big      plant + AIC at 131,072 and 262,144 arms, both plants
 #   bash bench/gpu_suite.sh OUT mem      the same part, packed on its own (BENCH_BATCHES up to
 #                                        the memory limit, BENCH_STEPS ticks)
+#   bash bench/gpu_suite.sh OUT compile  compile time and bytes of the closed loop against batch
+#                                        size, compiled only (bench/compile_scaling.py)
 #   bash bench/gpu_suite.sh OUT loop     the rollout against a hand-written loop
 #   bash bench/gpu_suite.sh OUT sweeps   trials/s against batch size
 #   bash bench/gpu_suite.sh OUT mvae     50k image set with the in-loop camera, full MVAE, bench/vae
@@ -103,6 +105,9 @@ big|mem)  # plant + AIC at the largest batches (the 1000x target; mem: the memor
   fi
   BENCH_CONTROLLERS=${BENCH_CONTROLLERS:-aic} BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
     BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
+  ;;
+compile)  # compiled only, no arm made: a compile that stalls apart from a run past the limit
+  run "${COMPILE_S:-150}" compile_scaling
   ;;
 loop)  # the rollout against a hand-written loop (bench/loop_overhead.py, 65,536 arms)
   run "${LOOP_S:-200}" loop_overhead

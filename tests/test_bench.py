@@ -142,3 +142,24 @@ def test_the_gpu_suite_memory_part_records_its_compiler_settings(tmp_path):
     assert [r["batch"] for r in res["throughput"]] == [2]
     assert res["compiler_remat_pass"] is False
     assert "--xla_gpu_autotune_level=0" in res["xla_flags"]
+
+
+def test_compile_scaling_reports_the_bytes_of_each_size(monkeypatch, tmp_path):
+    # bench/compile_scaling.py reports the bytes a size would need without running it: the
+    # footprint must grow with the batch, and each row must be saved as it is compiled
+    import json
+
+    import pytest
+
+    import bench.compile_scaling as compile_scaling
+
+    monkeypatch.setenv("BENCH_PARTIAL_DIR", str(tmp_path))
+    res = compile_scaling.run(controllers=["plant-step"], batches=[2, 4096], plants=["sweep"])
+    assert not res["errors"] and [r["batch"] for r in res["compile"]] == [2, 4096]
+    small, big = res["compile"]
+    assert big["device_bytes"] > 1000 * small["device_bytes"] / 2 > 0
+    assert all(r["compile_s"] > 0 and r["n_steps"] == 20 for r in res["compile"])
+    (saved,) = tmp_path.glob("compile_scaling_partial-*.json")
+    assert json.loads(saved.read_text())["compile"] == json.loads(json.dumps(res["compile"]))
+    with pytest.raises(ValueError, match="unknown plant"):
+        compile_scaling.run(plants=["moon"])

@@ -1,0 +1,82 @@
+"""Compile time and XLA's memory analysis of the batched closed loop against batch size,
+without running it.
+
+    python -m bench --only compile_scaling     ($BENCH_CONTROLLERS, $BENCH_BATCHES,
+                                                $BENCH_PLANTS, $BENCH_STEPS as closed_loop)
+
+Why (issue 9, attempts 24-25 in docs/performance.md): on a GPU the closed loop at 16.8M
+arms and past it never finished compiling inside a device call, so no out-of-memory row
+exists. The rollout here is lowered from shapes and only compiled, so no arm's array is
+ever made: a size past a device's memory still compiles and reports the bytes it would ask
+for, and a compile whose time jumps with the batch shows up as a compile, not as a run.
+On a GPU each row also says whether those bytes fit the device's allocator limit.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+from bench.closed_loop import PLANTS, _compile, memory_footprint, prepare
+from bench.common import save_partial
+
+
+def _device_limit() -> int | None:
+    """Bytes the device's allocator may hand out (``memory_stats()['bytes_limit']``);
+    ``None`` on a CPU, which reports none."""
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001  (not every runtime provides it)
+        return None
+    return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
+
+
+def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dict:
+    """One row per (controller, batch, plant): ``compile_s`` and XLA's ``device_bytes`` /
+    ``bytes_per_arm``, and, where the device reports a limit, ``fits_device``. Defaults:
+    the AIC on the sweep plant, 20 ticks, at 1M to 33.6M arms (8 and 1,024 with ``quick``);
+    the environment variables of :func:`bench.closed_loop.run` choose others."""
+    env = os.environ.get
+    if controllers is None:
+        controllers = env("BENCH_CONTROLLERS", "aic").split(",")
+    if plants is None:
+        plants = env("BENCH_PLANTS", "sweep").split(",")
+    bad = [p for p in plants if p not in PLANTS]
+    if bad:
+        raise ValueError(f"unknown plant(s) {bad}; choose from {PLANTS}")
+    if batches is None:
+        given = env("BENCH_BATCHES")
+        batches = (
+            [int(b) for b in given.split(",")]
+            if given
+            else ([8, 1024] if quick else [2**20, 2**23, 2**24, 2**25])
+        )
+    n_steps = int(env("BENCH_STEPS", 20))
+    if n_steps < 1:
+        raise ValueError(f"BENCH_STEPS must be a positive number of ticks, got {n_steps}")
+    limit = _device_limit()
+    rows, errors = [], {}
+    for name in controllers:
+        for p in plants:
+            for b in batches:
+                case = f"{name}@{b}@{p}"
+                try:
+                    low, _, steps = prepare(name, b, n_steps, p)
+                except Exception as e:  # an unknown controller, a missing model
+                    errors[case] = f"{type(e).__name__}: {str(e)[:200]}"
+                    continue
+                comp, c_s = _compile(low)
+                if isinstance(comp, Exception):
+                    errors[case] = f"{type(comp).__name__}: {str(comp)[:200]}"
+                else:
+                    row = {"controller": name, "plant": p, "batch": b, "n_steps": steps,
+                           "compile_s": c_s, **(memory_footprint(comp, b) or {})}  # fmt: skip
+                    if limit is not None and "device_bytes" in row:
+                        row["device_bytes_limit"] = limit
+                        row["fits_device"] = row["device_bytes"] <= limit
+                    rows.append(row)
+                    del comp  # one compiled program held at a time
+                # a time box may end inside the next, slower compile
+                save_partial("compile_scaling", {"compile": rows, "errors": errors})
+    return {"compile": rows, "errors": errors, "n_steps": n_steps}
