@@ -8,6 +8,7 @@ FCI emulation, one arm in a Python loop; the ratio is reported per row.
 
 from __future__ import annotations
 
+import os
 import re
 import time
 from typing import NamedTuple
@@ -218,7 +219,6 @@ def _compile_all(lowered: dict) -> dict:
     case runs as soon as its own compile ends (:func:`_compiled_in_turn`), where session
     9's H200 call waited for all six (one past the memory limit, slow in
     rematerialization) and its time box ended with no row."""
-    import os
     from concurrent.futures import ThreadPoolExecutor
 
     workers = max(1, min(len(lowered), (os.cpu_count() or 2) // 2))
@@ -236,15 +236,9 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     reported in ``errors``, and larger ones of that case are not run, and say so there); the
     default sizes cap MAIC-VAE's image batch. Each row's ratio is against the baseline on the
     same plant's C model, measured in the same run."""
-    import os
-
     gpu = jax.default_backend() != "cpu"
     env_c, env_b = os.environ.get("BENCH_CONTROLLERS"), os.environ.get("BENCH_BATCHES")
-    if plants is None:
-        plants = os.environ.get("BENCH_PLANTS", "table").split(",")
-    bad = [p for p in plants if p not in PLANTS]
-    if bad:
-        raise ValueError(f"unknown plant(s) {bad}; choose from {PLANTS}")
+    plants = plants_asked(plants, "table")
     if controllers is None:
         controllers = env_c.split(",") if env_c else ("aic", "maic-gp", "maic-vae")
     if batches is None and env_b:
@@ -252,9 +246,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     chosen = batches is not None  # sizes asked for are all run, up to the memory limit
     if batches is None:
         batches = [1, 8] if quick else ([1, 8192, 131072] if gpu else [1, 16, 128])
-    n_steps = int(os.environ.get("BENCH_STEPS", 200 if quick else 1000))
-    if n_steps < 1:
-        raise ValueError(f"BENCH_STEPS must be a positive number of ticks, got {n_steps}")
+    n_steps = ticks_asked(200 if quick else 1000)
     bases = {p: numpy_aic_baseline(2000 if quick else 10000, p) for p in plants}
     rows, errors = [], {}
     present = (*registry.names(), *PLANT_ONLY)
@@ -273,7 +265,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         try:
             lowered[case], make_args[case], steps[case] = prepare(*case[:2], n_steps, case[2])
         except Exception as e:  # a missing model
-            errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
+            errors[_case_name(case)] = error_text(e)
     order = {case: i for i, case in enumerate(cases)}  # rows in the cases' order, as asked
     failed = {}  # (name, plant) -> the smallest batch that failed
     for case, (comp, c_s) in _compiled_in_turn(lowered, gpu):
@@ -286,7 +278,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
                     raise comp
                 r = measure(name, b, comp, make_args.pop(case)(), steps[case], c_s, p)
             except Exception as e:  # out of memory at the top batch sizes
-                errors[_case_name(case)] = f"{type(e).__name__}: {str(e)[:200]}"
+                errors[_case_name(case)] = error_text(e)
                 failed[(name, p)] = min(b, failed.get((name, p), b))
             else:
                 r["compile_parallel"] = gpu
@@ -316,6 +308,30 @@ def _compiled_in_turn(lowered: dict, gpu: bool):
     case_of = {f: case for case, f in futs.items()}
     for f in as_completed(futs.values()):
         yield case_of[f], f.result()
+
+
+def plants_asked(plants, default: str) -> list[str]:
+    """``plants``, else ``$BENCH_PLANTS`` (a comma list), else ``default``; each checked
+    against :data:`PLANTS`."""
+    if plants is None:
+        plants = os.environ.get("BENCH_PLANTS", default).split(",")
+    bad = [p for p in plants if p not in PLANTS]
+    if bad:
+        raise ValueError(f"unknown plant(s) {bad}; choose from {PLANTS}")
+    return plants
+
+
+def ticks_asked(default: int) -> int:
+    """Ticks per rollout: ``$BENCH_STEPS``, else ``default``; a positive number."""
+    n_steps = int(os.environ.get("BENCH_STEPS", default))
+    if n_steps < 1:
+        raise ValueError(f"BENCH_STEPS must be a positive number of ticks, got {n_steps}")
+    return n_steps
+
+
+def error_text(e: BaseException) -> str:
+    """How a failed case is reported in ``errors``: its type and the start of its message."""
+    return f"{type(e).__name__}: {str(e)[:200]}"
 
 
 def _case_name(case: tuple) -> str:

@@ -18,7 +18,15 @@ import os
 
 import jax
 
-from bench.closed_loop import PLANTS, _compile, memory_footprint, prepare
+from bench.closed_loop import (
+    _case_name,
+    _compile,
+    error_text,
+    memory_footprint,
+    plants_asked,
+    prepare,
+    ticks_asked,
+)
 from bench.common import save_partial
 
 
@@ -40,11 +48,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     env = os.environ.get
     if controllers is None:
         controllers = env("BENCH_CONTROLLERS", "aic").split(",")
-    if plants is None:
-        plants = env("BENCH_PLANTS", "sweep").split(",")
-    bad = [p for p in plants if p not in PLANTS]
-    if bad:
-        raise ValueError(f"unknown plant(s) {bad}; choose from {PLANTS}")
+    plants = plants_asked(plants, "sweep")
     if batches is None:
         given = env("BENCH_BATCHES")
         batches = (
@@ -52,23 +56,21 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
             if given
             else ([8, 1024] if quick else [2**20, 2**23, 2**24, 2**25])
         )
-    n_steps = int(env("BENCH_STEPS", 20))
-    if n_steps < 1:
-        raise ValueError(f"BENCH_STEPS must be a positive number of ticks, got {n_steps}")
+    n_steps = ticks_asked(20)
     limit = _device_limit()
     rows, errors = [], {}
     for name in controllers:
         for p in plants:
             for b in batches:
-                case = f"{name}@{b}@{p}"
+                case = _case_name((name, b, p))
                 try:
                     low, _, steps = prepare(name, b, n_steps, p)
                 except Exception as e:  # an unknown controller, a missing model
-                    errors[case] = f"{type(e).__name__}: {str(e)[:200]}"
+                    errors[case] = error_text(e)
                     continue
                 comp, c_s = _compile(low)
                 if isinstance(comp, Exception):
-                    errors[case] = f"{type(comp).__name__}: {str(comp)[:200]}"
+                    errors[case] = error_text(comp)
                 else:
                     row = {"controller": name, "plant": p, "batch": b, "n_steps": steps,
                            "compile_s": c_s, **(memory_footprint(comp, b) or {})}  # fmt: skip
