@@ -146,7 +146,10 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     tm = rollout.timing(sc, plant.dt, n_steps * plant.dt, block=ctrl.slow_every)
     params = ctrl.default_params()
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
-    runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant)
+    runner = rollout.make_runner(
+        plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant,
+        arm_chunk=arm_chunk_asked(batch),
+    )  # fmt: skip
     model = rollout.model_arg(plant, fold)  # None: folded in as constants
     start = jnp.asarray(sc.start, dtype)
 
@@ -198,6 +201,7 @@ def measure(
     return {"controller": name, "plant": plant, "batch": batch,
             "arm_steps_per_s": batch * n_steps / dt, "n_steps": n_steps,
             "compile_s": compile_s, "first_run_s": first_s, "finite": ok,
+            **({"arm_chunk": c} if (c := arm_chunk_asked(batch)) else {}),
             **(hlo_kernels(compiled, n_steps) or {}),
             **(memory_footprint(compiled, batch) or {})}  # fmt: skip
 
@@ -327,6 +331,19 @@ def ticks_asked(default: int) -> int:
     if n_steps < 1:
         raise ValueError(f"BENCH_STEPS must be a positive number of ticks, got {n_steps}")
     return n_steps
+
+
+def arm_chunk_asked(batch: int) -> int | None:
+    """Arms a chunk of a rollout of ``batch`` arms runs (``make_runner(arm_chunk=...)``):
+    ``$BENCH_ARM_CHUNK`` where it is set and smaller than ``batch``, else ``None`` (one
+    vmap over every arm, the default)."""
+    given = os.environ.get("BENCH_ARM_CHUNK")
+    if not given:
+        return None
+    chunk = int(given)
+    if chunk < 1:
+        raise ValueError(f"BENCH_ARM_CHUNK must be a positive number of arms, got {chunk}")
+    return chunk if chunk < batch else None
 
 
 def error_text(e: BaseException) -> str:

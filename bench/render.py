@@ -37,7 +37,7 @@ def _fmt(v):
 
 
 def _table(rows: list[dict]) -> str:
-    cols = list(rows[0].keys())
+    cols = list(dict.fromkeys(c for r in rows for c in r))  # every row's keys, first seen first
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     out += ["| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
     return "\n".join(out)

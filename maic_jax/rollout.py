@@ -319,6 +319,7 @@ def make_runner(
     log: bool = True,
     stop_failed: bool = False,
     keep_final: bool = False,
+    arm_chunk: int | None = None,
 ):
     """A jitted batched rollout ``(params, dists, keys, model, goals, q0) -> Result``.
 
@@ -333,7 +334,25 @@ def make_runner(
     that discard them. ``keep_final``: return the whole final Carry (the MJX data of every
     arm) in ``Result.final``; off, XLA drops the loop's carried MJX fields that nothing reads
     (attempt 19).
+
+    ``arm_chunk``: run the arms ``arm_chunk`` at a time inside the one compiled program
+    (``jax.lax.map(..., batch_size=arm_chunk)``: a scan over chunks, each chunk vmapped, the
+    remainder vmapped once more). Every intermediate array is then a chunk's, not the
+    batch's: the device holds the whole batch's inputs and results but only one chunk's
+    working state, and XLA compiles chunk-sized kernels. For batches past what one vmapped
+    program compiles or fits (docs/performance.md, attempt 26). Each arm's arithmetic is
+    unchanged; XLA may fuse a chunk's shapes differently, so results agree to rounding
+    (1e-12 relative in float64, ``tests/test_aic_uaic.py``). Needs ``model_in_axes=None``
+    and ``params_in_axes`` None or 0.
     """
+    if arm_chunk is not None:
+        if isinstance(arm_chunk, bool) or not isinstance(arm_chunk, int) or arm_chunk < 1:
+            raise ValueError(f"arm_chunk must be a positive int or None, got {arm_chunk!r}")
+        if model_in_axes is not None or params_in_axes not in (None, 0):
+            raise ValueError(
+                "arm_chunk needs model_in_axes=None and params_in_axes None or 0, got "
+                f"{model_in_axes!r} and {params_in_axes!r}"
+            )
 
     def resolve(model):
         return plant.model if model is None else model
@@ -382,7 +401,35 @@ def make_runner(
         carry = jax.vmap(init, in_axes=axes)(params, dist, key, model, goals, q0)
         return jax.vmap(one, in_axes=axes + (0,))(params, dist, key, model, goals, q0, carry)
 
-    return jax.jit(batched)
+    if arm_chunk is None:
+        return jax.jit(batched)
+
+    def chunked(params, dist, key, model, goals, q0):
+        # The per-arm arguments are split into chunks; the shared ones are closed over.
+        # Written out rather than lax.map(batch_size=...), which vmaps a one-arm function:
+        # `batched` must see a chunk, to keep its separate vmap of the initial carries.
+        per_arm = (params, dist, key) if params_in_axes == 0 else (dist, key)
+
+        def run(xs):
+            p, d, k = xs if params_in_axes == 0 else (params, *xs)
+            return batched(p, d, k, model, goals, q0)
+
+        n = jax.tree_util.tree_leaves(key)[0].shape[0]
+        n_full = n - n % arm_chunk
+        if n_full == 0:
+            return run(per_arm)
+        head = jax.tree_util.tree_map(
+            lambda x: x[:n_full].reshape(n_full // arm_chunk, arm_chunk, *x.shape[1:]), per_arm
+        )
+        out = jax.tree_util.tree_map(
+            lambda y: y.reshape(n_full, *y.shape[2:]), jax.lax.map(run, head)
+        )
+        if n_full == n:
+            return out
+        tail = run(jax.tree_util.tree_map(lambda x: x[n_full:], per_arm))
+        return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), out, tail)
+
+    return jax.jit(chunked)
 
 
 def fold_model_default() -> bool:
