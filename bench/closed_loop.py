@@ -148,7 +148,7 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
     runner = rollout.make_runner(
         plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant,
-        arm_chunk=arm_chunk_asked(batch),
+        arm_chunk=arm_chunk_asked(batch, name),
     )  # fmt: skip
     model = rollout.model_arg(plant, fold)  # None: folded in as constants
     start = jnp.asarray(sc.start, dtype)
@@ -201,7 +201,7 @@ def measure(
     return {"controller": name, "plant": plant, "batch": batch,
             "arm_steps_per_s": batch * n_steps / dt, "n_steps": n_steps,
             "compile_s": compile_s, "first_run_s": first_s, "finite": ok,
-            **({"arm_chunk": c} if (c := arm_chunk_asked(batch)) else {}),
+            **({"arm_chunk": c} if (c := arm_chunk_asked(batch, name)) else {}),
             **(hlo_kernels(compiled, n_steps) or {}),
             **(memory_footprint(compiled, batch) or {})}  # fmt: skip
 
@@ -236,7 +236,8 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     """``controllers`` / ``batches`` / ``plants`` default to ``$BENCH_CONTROLLERS`` /
     ``$BENCH_BATCHES`` / ``$BENCH_PLANTS`` (comma lists, for time-boxed device calls) or AIC,
     MAIC-GP, MAIC-VAE at the sizes below, on the table's plant; ``$BENCH_STEPS`` ticks per
-    rollout (default 1000). Sizes asked for are all run (a size that runs out of memory is
+    rollout (default 1000); ``$BENCH_ARM_CHUNK`` arms a chunk (:func:`arm_chunk_asked`;
+    rows then carry ``arm_chunk``). Sizes asked for are all run (a size that runs out of memory is
     reported in ``errors``, and larger ones of that case are not run, and say so there); the
     default sizes cap MAIC-VAE's image batch. Each row's ratio is against the baseline on the
     same plant's C model, measured in the same run."""
@@ -333,12 +334,12 @@ def ticks_asked(default: int) -> int:
     return n_steps
 
 
-def arm_chunk_asked(batch: int) -> int | None:
-    """Arms a chunk of a rollout of ``batch`` arms runs (``make_runner(arm_chunk=...)``):
-    ``$BENCH_ARM_CHUNK`` where it is set and smaller than ``batch``, else ``None`` (one
-    vmap over every arm, the default)."""
+def arm_chunk_asked(batch: int, name: str) -> int | None:
+    """Arms a chunk of ``name``'s rollout of ``batch`` arms runs (``make_runner(arm_chunk=
+    ...)``): ``$BENCH_ARM_CHUNK`` where it is set and smaller than ``batch``, else ``None``
+    (one vmap over every arm, the default; always for :data:`PLANT_ONLY`, not chunked)."""
     given = os.environ.get("BENCH_ARM_CHUNK")
-    if not given:
+    if not given or name in PLANT_ONLY:
         return None
     chunk = int(given)
     if chunk < 1:

@@ -75,8 +75,8 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
                 else:
                     row = {"controller": name, "plant": p, "batch": b, "n_steps": steps,
                            "compile_s": c_s, **(memory_footprint(comp, b) or {})}  # fmt: skip
-                    if arm_chunk_asked(b):
-                        row["arm_chunk"] = arm_chunk_asked(b)
+                    if chunk := arm_chunk_asked(b, name):
+                        row["arm_chunk"] = chunk
                     if limit is not None and "device_bytes" in row:
                         row["device_bytes_limit"] = limit
                         row["fits_device"] = row["device_bytes"] <= limit

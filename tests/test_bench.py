@@ -163,3 +163,20 @@ def test_compile_scaling_reports_the_bytes_of_each_size(monkeypatch, tmp_path):
     assert json.loads(saved.read_text())["compile"] == json.loads(json.dumps(res["compile"]))
     with pytest.raises(ValueError, match="unknown plant"):
         compile_scaling.run(plants=["moon"])
+
+
+def test_arm_chunk_asked_reads_bench_arm_chunk(monkeypatch):
+    # $BENCH_ARM_CHUNK chunks a controller's rollout only where the batch is larger than a
+    # chunk; the plant-only cases are never chunked, so their rows must not say they were
+    import pytest
+
+    from bench.closed_loop import arm_chunk_asked
+
+    monkeypatch.delenv("BENCH_ARM_CHUNK", raising=False)
+    assert arm_chunk_asked(10**6, "aic") is None
+    monkeypatch.setenv("BENCH_ARM_CHUNK", "1024")
+    assert arm_chunk_asked(4096, "aic") == 1024
+    assert arm_chunk_asked(1024, "aic") is None and arm_chunk_asked(4096, "plant-step") is None
+    monkeypatch.setenv("BENCH_ARM_CHUNK", "0")
+    with pytest.raises(ValueError, match="BENCH_ARM_CHUNK"):
+        arm_chunk_asked(4096, "aic")
