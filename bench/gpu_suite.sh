@@ -10,6 +10,8 @@
 #   bash bench/gpu_suite.sh OUT big      plant + AIC at 131,072 and 262,144 arms, both plants
 #   bash bench/gpu_suite.sh OUT mem      the same part, packed on its own (BENCH_BATCHES up to
 #                                        the memory limit, BENCH_STEPS ticks)
+#   bash bench/gpu_suite.sh OUT chunk    the closed loop in arm chunks to the memory limit (AIC,
+#                                        MAIC-GP, MAIC-VAE; attempt 26; CHUNK_SPECS picks)
 #   bash bench/gpu_suite.sh OUT compile  compile time and bytes of the closed loop against batch
 #                                        size, compiled only (bench/compile_scaling.py)
 #   bash bench/gpu_suite.sh OUT loop     the rollout against a hand-written loop
@@ -107,6 +109,22 @@ big|mem)  # plant + AIC at the largest batches (the 1000x target; mem: the memor
   fi
   BENCH_CONTROLLERS=${BENCH_CONTROLLERS:-aic} BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
     BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
+  ;;
+chunk)  # attempt 26: the closed loop in arm chunks inside one program, up to the memory limit
+  # CHUNK_SPECS: space-separated controller:box_s:plant:arms_a_chunk:ticks:batches; each
+  # controller's JSON is renamed closed_loop_chunk_<controller>[_partial]-<platform>.json
+  specs=${CHUNK_SPECS:-"aic:180:sweep:8388608:10:33554432,134217728,1073741824
+    maic-gp:200:sweep:8388608:10:33554432,134217728,1073741824
+    maic-vae:150:table:1024:200:1024,4096,16384,65536"}
+  for spec in $specs; do
+    IFS=: read -r c t p n s b <<< "$spec"
+    BENCH_CONTROLLERS=$c BENCH_PLANTS=$p BENCH_ARM_CHUNK=$n BENCH_STEPS=$s BENCH_BATCHES=$b \
+      run "$t" closed_loop
+    for f in "$r"/closed_loop-*.json "$r"/closed_loop_partial-*.json; do
+      [ -f "$f" ] && mv "$f" "${f/closed_loop/closed_loop_chunk_${c//-/_}}"
+    done
+    pack
+  done
   ;;
 compile)  # compiled only, no arm made: a compile that stalls apart from a run past the limit
   run "${COMPILE_S:-150}" compile_scaling

@@ -180,3 +180,30 @@ def test_arm_chunk_asked_reads_bench_arm_chunk(monkeypatch):
     monkeypatch.setenv("BENCH_ARM_CHUNK", "0")
     with pytest.raises(ValueError, match="BENCH_ARM_CHUNK"):
         arm_chunk_asked(4096, "aic")
+
+
+def test_the_gpu_suite_chunk_part_names_each_controllers_result(tmp_path):
+    # the `chunk` part (attempt 26) runs one closed loop per controller in arm chunks; each
+    # result must survive the next under its own name, its rows saying they were chunked
+    import json
+    import os
+    import subprocess
+    import sys
+    import tarfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "CHUNK_SPECS": "aic:300:sweep:4:10:10 plant-step:300:sweep:4:10:2",
+        "BENCH_TMP": str(tmp_path / "r"),
+    }
+    out = tmp_path / "out"
+    subprocess.run(["bash", "bench/gpu_suite.sh", str(out), "chunk"], cwd=root, env=env,
+                   check=True, capture_output=True, timeout=400)  # fmt: skip
+    with tarfile.open(out / "results-chunk.tgz") as tar:
+        aic = json.load(tar.extractfile("./closed_loop_chunk_aic-cpu.json"))
+        plant = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
+    assert [(r["batch"], r["arm_chunk"]) for r in aic["throughput"]] == [(10, 4)]
+    assert [r["batch"] for r in plant["throughput"]] == [2] and not plant["errors"]
