@@ -325,31 +325,32 @@ def test_runner_with_the_model_folded_in_equals_the_model_passed():
 
 def test_runner_in_arm_chunks_equals_one_vmap_over_every_arm():
     # arm_chunk splits the arms inside the one program (attempt 26): 10 arms in chunks of 4
-    # are two full chunks and a remainder of 2; a gain sweep's per-arm params are split too
+    # are two full chunks and a remainder of 2. A gain sweep's per-arm params are split with
+    # the arms; shared params are closed over (the same gains stacked must give the same)
     sc = scen.get("vanilla", hold_s=0.05, transient_s=0.025)
     plant = scen.build_plant(sc)
     dtype = plant.model.opt.timestep.dtype
     ctrl = controllers.get("aic")
-    tm = rollout.timing(sc, plant.dt)
+    tm = rollout.timing(sc, plant.dt, 0.06)
     keys = jax.random.split(jax.random.PRNGKey(1), 10)
     dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys)
     base = ctrl.default_params()
     params = jax.tree.map(lambda x: jnp.stack([x * (1 + 0.05 * i) for i in range(10)]), base)
+    same = jax.tree.map(lambda x: jnp.stack([x] * 10), base)
     goals, q0 = rollout.make_goals(sc, (), dtype), jnp.asarray(sc.start, dtype)
-    for p_axes, p in ((None, base), (0, params)):
-        whole = rollout.make_runner(plant, ctrl, tm, log=False, params_in_axes=p_axes)
-        chunked = rollout.make_runner(
-            plant, ctrl, tm, log=False, params_in_axes=p_axes, arm_chunk=4
-        )
-        a = jax.device_get(whole(p, dists, keys, None, goals, q0))
-        b = jax.device_get(chunked(p, dists, keys, None, goals, q0))
+    whole = rollout.make_runner(plant, ctrl, tm, log=False, params_in_axes=0)
+    per_arm = rollout.make_runner(plant, ctrl, tm, log=False, params_in_axes=0, arm_chunk=4)
+    shared = rollout.make_runner(plant, ctrl, tm, log=False, arm_chunk=4)
+    # the same arithmetic per arm; XLA may fuse a chunk's shapes differently (rounding)
+    close = partial(np.testing.assert_allclose, rtol=1e-12, atol=1e-15)
+    for p, a_run, b_run in ((params, whole, per_arm), (same, whole, None)):
+        a = jax.device_get(a_run(p, dists, keys, None, goals, q0))
+        b = jax.device_get((b_run or shared)(p if b_run else base, dists, keys, None, goals, q0))
         assert b.acc["goal"]["sq"].shape[0] == 10
-        # the same arithmetic per arm; XLA may fuse a chunk's shapes differently (rounding)
-        close = partial(np.testing.assert_allclose, rtol=1e-12, atol=1e-15)
         jax.tree.map(close, (a.acc, a.final_ctrl), (b.acc, b.final_ctrl))
         assert all(np.array_equal(a.flags[k], b.flags[k]) for k in a.flags)
-    # the gain sweep's arms differ, so a chunk put back in the wrong place would show
-    assert not np.array_equal(a.acc["goal"]["sq"][0], a.acc["goal"]["sq"][9])
+        if b_run:  # the gain sweep's arms differ, so a chunk put back in the wrong place shows
+            assert not np.allclose(a.acc["goal"]["sq"][0], a.acc["goal"]["sq"][9])
     for bad in (0, -3, 2.5, True):
         with pytest.raises(ValueError, match="arm_chunk"):
             rollout.make_runner(plant, ctrl, tm, arm_chunk=bad)
