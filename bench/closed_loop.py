@@ -237,10 +237,10 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     ``$BENCH_BATCHES`` / ``$BENCH_PLANTS`` (comma lists, for time-boxed device calls) or AIC,
     MAIC-GP, MAIC-VAE at the sizes below, on the table's plant; ``$BENCH_STEPS`` ticks per
     rollout (default 1000); ``$BENCH_ARM_CHUNK`` arms a chunk (:func:`arm_chunk_asked`;
-    rows then carry ``arm_chunk``). Sizes asked for are all run (a size that runs out of memory is
-    reported in ``errors``, and larger ones of that case are not run, and say so there); the
-    default sizes cap MAIC-VAE's image batch. Each row's ratio is against the baseline on the
-    same plant's C model, measured in the same run."""
+    rows then carry ``arm_chunk``). Sizes asked for are all run (a size that runs out of
+    memory is reported in ``errors``, and larger ones of that case are not run, and say so
+    there); the default sizes cap MAIC-VAE's image batch. Each row's ratio is against the
+    baseline on the same plant's C model, measured in the same run."""
     gpu = jax.default_backend() != "cpu"
     env_c, env_b = os.environ.get("BENCH_CONTROLLERS"), os.environ.get("BENCH_BATCHES")
     plants = plants_asked(plants, "table")

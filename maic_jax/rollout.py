@@ -336,8 +336,8 @@ def make_runner(
     (attempt 19).
 
     ``arm_chunk``: run the arms ``arm_chunk`` at a time inside the one compiled program
-    (``jax.lax.map(..., batch_size=arm_chunk)``: a scan over chunks, each chunk vmapped, the
-    remainder vmapped once more). Every intermediate array is then a chunk's, not the
+    (a ``jax.lax.map`` over chunks, each chunk vmapped as above, the remainder vmapped once
+    more). Every intermediate array is then a chunk's, not the
     batch's: the device holds the whole batch's inputs and results but only one chunk's
     working state, and XLA compiles chunk-sized kernels. For batches past what one vmapped
     program compiles or fits (docs/performance.md, attempt 26). Each arm's arithmetic is
