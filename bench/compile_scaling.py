@@ -14,7 +14,9 @@ On a GPU each row also says whether those bytes fit the device's allocator limit
 
 from __future__ import annotations
 
+import math
 import os
+import re
 
 import jax
 
@@ -41,9 +43,33 @@ def _device_limit() -> int | None:
     return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
 
 
+def largest_per_arm_array(compiled, batch: int) -> dict | None:
+    """The array of the compiled program with the most elements an arm, among those whose
+    shape has a ``batch``-long axis: its shape, its elements an arm, and whether its element
+    count passes 2^31 - 1 (where 32-bit indexing ends; attempt 26 in docs/performance.md).
+    ``None`` where the runtime gives no HLO text or no shape has such an axis."""
+    try:
+        text = compiled.as_text()
+    except Exception:  # noqa: BLE001  (not every runtime provides it)
+        return None
+    best = None
+    for m in re.finditer(r"\b[a-z]+[0-9]*\[([0-9,]+)\]", text):
+        dims = [int(d) for d in m.group(1).split(",")]
+        if batch in dims:
+            n = math.prod(dims)
+            if best is None or n > best[0]:
+                best = (n, dims)
+    if best is None:
+        return None
+    n, dims = best
+    return {"largest_array_shape": dims, "largest_array_elements_per_arm": n // batch,
+            "largest_array_past_int32": n > 2**31 - 1}  # fmt: skip
+
+
 def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dict:
-    """One row per (controller, batch, plant): ``compile_s`` and XLA's ``device_bytes`` /
-    ``bytes_per_arm``, and, where the device reports a limit, ``fits_device``. Defaults:
+    """One row per (controller, batch, plant): ``compile_s``, XLA's ``device_bytes`` /
+    ``bytes_per_arm``, the largest per-arm array (:func:`largest_per_arm_array`), and, where
+    the device reports a limit, ``fits_device``. Defaults:
     the AIC on the sweep plant, 20 ticks, at 1M to 33.6M arms (8 and 1,024 with ``quick``);
     the environment variables of :func:`bench.closed_loop.run` choose others."""
     env = os.environ.get
@@ -75,6 +101,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
                 else:
                     row = {"controller": name, "plant": p, "batch": b, "n_steps": steps,
                            "compile_s": c_s, **(memory_footprint(comp, b) or {})}  # fmt: skip
+                    row.update(largest_per_arm_array(comp, b) or {})
                     if chunk := arm_chunk_asked(b, name):
                         row["arm_chunk"] = chunk
                     if limit is not None and "device_bytes" in row:

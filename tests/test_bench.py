@@ -159,6 +159,9 @@ def test_compile_scaling_reports_the_bytes_of_each_size(monkeypatch, tmp_path):
     small, big = res["compile"]
     assert big["device_bytes"] > 1000 * small["device_bytes"] / 2 > 0
     assert all(r["compile_s"] > 0 and r["n_steps"] == 20 for r in res["compile"])
+    # the largest per-arm array has the batch axis; none of 4,096 arms passes 2^31 elements
+    assert 4096 in big["largest_array_shape"] and not big["largest_array_past_int32"]
+    assert big["largest_array_elements_per_arm"] >= 7
     (saved,) = tmp_path.glob("compile_scaling_partial-*.json")
     assert json.loads(saved.read_text())["compile"] == json.loads(json.dumps(res["compile"]))
     with pytest.raises(ValueError, match="unknown plant"):
