@@ -337,10 +337,10 @@ def make_runner(
 
     ``arm_chunk``: run the arms ``arm_chunk`` at a time inside the one compiled program
     (a ``jax.lax.map`` over chunks, each chunk vmapped as above, the remainder vmapped once
-    more). Every intermediate array is then a chunk's, not the
-    batch's: the device holds the whole batch's inputs and results but only one chunk's
-    working state, and XLA compiles chunk-sized kernels. For batches past what one vmapped
-    program compiles or fits (docs/performance.md, attempt 26). Each arm's arithmetic is
+    more). Every intermediate array is then a chunk's, not the batch's: the device holds
+    the whole batch's inputs and results but only one chunk's working state, and XLA
+    compiles chunk-sized kernels. For batches past what one vmapped program compiles or
+    fits (docs/performance.md, attempt 26). Each arm's arithmetic is
     unchanged; XLA may fuse a chunk's shapes differently, so results agree to rounding
     (1e-12 relative in float64, ``tests/test_aic_uaic.py``). Needs ``model_in_axes=None``
     and ``params_in_axes`` None or 0.

@@ -343,13 +343,14 @@ def test_runner_in_arm_chunks_equals_one_vmap_over_every_arm():
     shared = rollout.make_runner(plant, ctrl, tm, log=False, arm_chunk=4)
     # the same arithmetic per arm; XLA may fuse a chunk's shapes differently (rounding)
     close = partial(np.testing.assert_allclose, rtol=1e-12, atol=1e-15)
-    for p, a_run, b_run in ((params, whole, per_arm), (same, whole, None)):
-        a = jax.device_get(a_run(p, dists, keys, None, goals, q0))
-        b = jax.device_get((b_run or shared)(p if b_run else base, dists, keys, None, goals, q0))
+    # (params of the one-vmap run, the chunked runner, its params)
+    for p_whole, chunked, p_chunked in ((params, per_arm, params), (same, shared, base)):
+        a = jax.device_get(whole(p_whole, dists, keys, None, goals, q0))
+        b = jax.device_get(chunked(p_chunked, dists, keys, None, goals, q0))
         assert b.acc["goal"]["sq"].shape[0] == 10
         jax.tree.map(close, (a.acc, a.final_ctrl), (b.acc, b.final_ctrl))
         assert all(np.array_equal(a.flags[k], b.flags[k]) for k in a.flags)
-        if b_run:  # the gain sweep's arms differ, so a chunk put back in the wrong place shows
+        if chunked is per_arm:  # the sweep's arms differ: a chunk put back out of place shows
             assert not np.allclose(a.acc["goal"]["sq"][0], a.acc["goal"]["sq"][9])
     for bad in (0, -3, 2.5, True):
         with pytest.raises(ValueError, match="arm_chunk"):
