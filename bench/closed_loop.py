@@ -130,10 +130,13 @@ class _Acc(NamedTuple):
     acc: dict
 
 
-def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
+def prepare(
+    name: str, batch: int, n_steps: int, plant_kind: str = "table", arm_chunk: int | None = None
+):
     """The lowered batched rollout of ``name`` at ``batch`` arms on ``plant_kind`` (one of
     :data:`PLANTS`), a function making its arguments, and its ticks; one of
-    :data:`PLANT_ONLY` for a plant alone."""
+    :data:`PLANT_ONLY` for a plant alone. ``arm_chunk``: arms a chunk (``make_runner(
+    arm_chunk=...)``), ``None`` for one vmap over every arm; ignored for a plant alone."""
     if name in PLANT_ONLY:
         return prepare_bare(batch, n_steps, plant_kind, name)
     base, fold = _split_model_suffix(name)
@@ -148,7 +151,7 @@ def prepare(name: str, batch: int, n_steps: int, plant_kind: str = "table"):
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
     runner = rollout.make_runner(
         plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant,
-        arm_chunk=arm_chunk_asked(batch, name),
+        arm_chunk=arm_chunk,
     )  # fmt: skip
     model = rollout.model_arg(plant, fold)  # None: folded in as constants
     start = jnp.asarray(sc.start, dtype)
@@ -188,9 +191,17 @@ def memory_footprint(compiled, batch: int) -> dict | None:
 
 
 def measure(
-    name: str, batch: int, compiled, args, n_steps: int, compile_s: float, plant: str = "table"
+    name: str,
+    batch: int,
+    compiled,
+    args,
+    n_steps: int,
+    compile_s: float,
+    plant: str = "table",
+    arm_chunk: int | None = None,
 ) -> dict:
-    """First call (warm-up) then one timed call of a compiled rollout."""
+    """First call (warm-up) then one timed call of a compiled rollout; the row carries
+    ``arm_chunk`` where it was compiled in chunks."""
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(*args).acc)
     first_s = time.perf_counter() - t0
@@ -201,7 +212,7 @@ def measure(
     return {"controller": name, "plant": plant, "batch": batch,
             "arm_steps_per_s": batch * n_steps / dt, "n_steps": n_steps,
             "compile_s": compile_s, "first_run_s": first_s, "finite": ok,
-            **({"arm_chunk": c} if (c := arm_chunk_asked(batch, name)) else {}),
+            **({"arm_chunk": arm_chunk} if arm_chunk else {}),
             **(hlo_kernels(compiled, n_steps) or {}),
             **(memory_footprint(compiled, batch) or {})}  # fmt: skip
 
@@ -265,10 +276,12 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
             if name == "maic-vae" and not chosen and b > (1024 if gpu else 16):
                 continue
             cases += [(name, b, p) for p in plants]
-    lowered, make_args, steps = {}, {}, {}
+    lowered, make_args, steps, chunks = {}, {}, {}, {}
     for case in cases:
         try:
-            lowered[case], make_args[case], steps[case] = prepare(*case[:2], n_steps, case[2])
+            name, b, p = case
+            chunks[case] = arm_chunk_asked(b, name)
+            lowered[case], make_args[case], steps[case] = prepare(name, b, n_steps, p, chunks[case])
         except Exception as e:  # a missing model
             errors[_case_name(case)] = error_text(e)
     order = {case: i for i, case in enumerate(cases)}  # rows in the cases' order, as asked
@@ -281,7 +294,8 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
             try:
                 if isinstance(comp, Exception):
                     raise comp
-                r = measure(name, b, comp, make_args.pop(case)(), steps[case], c_s, p)
+                args = make_args.pop(case)()
+                r = measure(name, b, comp, args, steps[case], c_s, p, chunks[case])
             except Exception as e:  # out of memory at the top batch sizes
                 errors[_case_name(case)] = error_text(e)
                 failed[(name, p)] = min(b, failed.get((name, p), b))

@@ -90,8 +90,9 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         for p in plants:
             for b in batches:
                 case = _case_name((name, b, p))
+                chunk = arm_chunk_asked(b, name)
                 try:
-                    low, _, steps = prepare(name, b, n_steps, p)
+                    low, _, steps = prepare(name, b, n_steps, p, chunk)
                 except Exception as e:  # an unknown controller, a missing model
                     errors[case] = error_text(e)
                     continue
@@ -102,7 +103,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
                     row = {"controller": name, "plant": p, "batch": b, "n_steps": steps,
                            "compile_s": c_s, **(memory_footprint(comp, b) or {})}  # fmt: skip
                     row.update(largest_per_arm_array(comp, b) or {})
-                    if chunk := arm_chunk_asked(b, name):
+                    if chunk:
                         row["arm_chunk"] = chunk
                     if limit is not None and "device_bytes" in row:
                         row["device_bytes_limit"] = limit

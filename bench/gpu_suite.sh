@@ -12,6 +12,8 @@
 #                                        the memory limit, BENCH_STEPS ticks)
 #   bash bench/gpu_suite.sh OUT chunk    the closed loop in arm chunks to the memory limit (AIC,
 #                                        MAIC-GP, MAIC-VAE; attempt 26; CHUNK_SPECS picks)
+#   bash bench/gpu_suite.sh OUT chunksize  one batch in one vmap and in chunks of several sizes,
+#                                        the same run (bench/arm_chunk.py; which chunk to use)
 #   bash bench/gpu_suite.sh OUT compile  compile time and bytes of the closed loop against batch
 #                                        size, compiled only (bench/compile_scaling.py)
 #   bash bench/gpu_suite.sh OUT loop     the rollout against a hand-written loop
@@ -113,8 +115,8 @@ big|mem)  # plant + AIC at the largest batches (the 1000x target; mem: the memor
 chunk)  # attempt 26: the closed loop in arm chunks inside one program, up to the memory limit
   # CHUNK_SPECS: space-separated controller:box_s:plant:arms_a_chunk:ticks:batches; each
   # controller's JSON is renamed closed_loop_chunk_<controller>[_partial]-<platform>.json
-  specs=${CHUNK_SPECS:-"aic:180:sweep:8388608:10:33554432,134217728,1073741824
-    maic-gp:200:sweep:8388608:10:33554432,134217728,1073741824
+  specs=${CHUNK_SPECS:-"aic:180:sweep:8388608:10:8388608,33554432,134217728,1073741824
+    maic-gp:200:sweep:8388608:10:8388608,33554432,134217728,1073741824
     maic-vae:150:table:1024:200:1024,4096,16384,65536"}
   for spec in $specs; do
     IFS=: read -r c t p n s b <<< "$spec"
@@ -125,6 +127,9 @@ chunk)  # attempt 26: the closed loop in arm chunks inside one program, up to th
     done
     pack
   done
+  ;;
+chunksize)  # one batch: one vmap against chunks of several sizes, each ratio from this run
+  run "${ARM_CHUNK_S:-250}" arm_chunk
   ;;
 compile)  # compiled only, no arm made: a compile that stalls apart from a run past the limit
   run "${COMPILE_S:-150}" compile_scaling

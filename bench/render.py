@@ -33,6 +33,8 @@ def _flat(d, prefix=""):
 def _fmt(v):
     if isinstance(v, float):
         return f"{v:.4g}"
+    if isinstance(v, (list, tuple)) and v and all(isinstance(x, float) for x in v):
+        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"  # e.g. timed rounds
     return str(v).replace("\n", " ")[:200]
 
 

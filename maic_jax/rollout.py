@@ -340,7 +340,9 @@ def make_runner(
     more). Every intermediate array is then a chunk's, not the batch's: the device holds
     the whole batch's inputs and results but only one chunk's working state, and XLA
     compiles chunk-sized kernels. For batches past what one vmapped program compiles or
-    fits (docs/performance.md, attempt 26). Each arm's arithmetic is
+    fits (docs/performance.md, attempt 26), and on a CPU for speed at tens of thousands of
+    arms (attempt 27: a chunk's working state stays small; ``python -m bench --only
+    arm_chunk`` measures the sizes against one vmap). Each arm's arithmetic is
     unchanged; XLA may fuse a chunk's shapes differently, so results agree to rounding
     (1e-12 relative in float64, ``tests/test_aic_uaic.py``). Needs ``model_in_axes=None``
     and ``params_in_axes`` None or 0.

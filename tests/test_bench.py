@@ -210,3 +210,34 @@ def test_the_gpu_suite_chunk_part_names_each_controllers_result(tmp_path):
         plant = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
     assert [(r["batch"], r["arm_chunk"]) for r in aic["throughput"]] == [(10, 4)]
     assert [r["batch"] for r in plant["throughput"]] == [2] and not plant["errors"]
+
+
+def test_the_arm_chunk_benchmark_compares_each_chunk_with_one_vmap(monkeypatch):
+    # one vmap first (the reference, ratio 1), then each chunk smaller than the batch;
+    # a chunk as large as the batch is not run (it would be the one vmap again)
+    import pytest
+
+    from bench import arm_chunk
+
+    monkeypatch.setenv("BENCH_ARM_CHUNKS", "64,16")
+    monkeypatch.setenv("BENCH_STEPS", "5")
+    monkeypatch.setenv("BENCH_REPEATS", "2")
+    for var in ("BENCH_CONTROLLERS", "BENCH_BATCHES", "BENCH_PLANTS", "BENCH_PARTIAL_DIR"):
+        monkeypatch.delenv(var, raising=False)
+    res = arm_chunk.run(quick=True)
+    assert not res["errors"]
+    assert [(r["batch"], r["arm_chunk"]) for r in res["by_chunk"]] == [(64, None), (64, 16)]
+    ref, chunked = res["by_chunk"]
+    assert ref["ratio_vs_one_vmap"] == 1.0 and chunked["finite"]
+    assert (
+        len(chunked["rounds_s"]) == 2
+        and chunked["arm_steps_per_s_best"] >= chunked["arm_steps_per_s"]
+    )
+    assert chunked["ratio_vs_one_vmap"] == chunked["arm_steps_per_s"] / ref["arm_steps_per_s"]
+    # page faults a call and the cost of one are counted (64 arms' temporaries are too few
+    # to compare the two programs by: the allocator may reuse them or not)
+    assert min(r["minor_page_faults_per_call"] for r in res["by_chunk"]) >= 0
+    assert res["fresh_page_fault_us"] > 0
+    monkeypatch.setenv("BENCH_ARM_CHUNKS", "16,0")
+    with pytest.raises(ValueError, match="BENCH_ARM_CHUNKS"):
+        arm_chunk.run(quick=True)
