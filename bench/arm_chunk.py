@@ -27,6 +27,8 @@ import numpy as np
 from bench.closed_loop import (
     _case_name,
     _compile,
+    batches_asked,
+    controllers_asked,
     error_text,
     memory_footprint,
     plants_asked,
@@ -112,11 +114,9 @@ def run(quick: bool = False) -> dict:
     131,072; ``quick``: 64 arms in chunks of 16.
     A variant that fails (out of memory) is reported in ``errors`` and timed no more."""
     gpu = jax.default_backend() != "cpu"
-    env_c, env_b = os.environ.get("BENCH_CONTROLLERS"), os.environ.get("BENCH_BATCHES")
-    controllers = env_c.split(",") if env_c else ["aic"]
-    if env_b:
-        batches = [int(b) for b in env_b.split(",")]
-    else:
+    controllers = controllers_asked(None, ["aic"])
+    batches = batches_asked(None)
+    if batches is None:
         batches = [64] if quick else ([2**23] if gpu else [2**18])
     if quick:
         default_chunks = [16]
@@ -144,7 +144,7 @@ def _timed_in_turn(name, batch, plant, n_steps, chunks, repeats, errors) -> list
     variants, args = _variants(name, batch, plant, n_steps, chunks, errors)
     times, faults, first, finite = {c: [] for c in variants}, {c: [] for c in variants}, {}, {}
     for round_ in range(repeats + 1):  # round 0 is the warm-up
-        for chunk, (comp, _, _) in list(variants.items()):
+        for chunk, (comp, _, _) in variants.items():
             if chunk not in times:
                 continue
             f0, t0 = _minor_faults(), time.perf_counter()

@@ -253,12 +253,9 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     there); the default sizes cap MAIC-VAE's image batch. Each row's ratio is against the
     baseline on the same plant's C model, measured in the same run."""
     gpu = jax.default_backend() != "cpu"
-    env_c, env_b = os.environ.get("BENCH_CONTROLLERS"), os.environ.get("BENCH_BATCHES")
     plants = plants_asked(plants, "table")
-    if controllers is None:
-        controllers = env_c.split(",") if env_c else ("aic", "maic-gp", "maic-vae")
-    if batches is None and env_b:
-        batches = [int(b) for b in env_b.split(",")]
+    controllers = controllers_asked(controllers, ("aic", "maic-gp", "maic-vae"))
+    batches = batches_asked(batches)
     chosen = batches is not None  # sizes asked for are all run, up to the memory limit
     if batches is None:
         batches = [1, 8] if quick else ([1, 8192, 131072] if gpu else [1, 16, 128])
@@ -327,6 +324,24 @@ def _compiled_in_turn(lowered: dict, gpu: bool):
     case_of = {f: case for case, f in futs.items()}
     for f in as_completed(futs.values()):
         yield case_of[f], f.result()
+
+
+def controllers_asked(controllers, default) -> list[str]:
+    """``controllers``, else ``$BENCH_CONTROLLERS`` (a comma list) where set and not empty,
+    else ``default``."""
+    if controllers is not None:
+        return list(controllers)
+    given = os.environ.get("BENCH_CONTROLLERS")
+    return given.split(",") if given else list(default)
+
+
+def batches_asked(batches) -> list[int] | None:
+    """``batches``, else ``$BENCH_BATCHES`` (a comma list) where set and not empty, else
+    ``None``: the caller's defaults."""
+    if batches is not None:
+        return list(batches)
+    given = os.environ.get("BENCH_BATCHES")
+    return [int(b) for b in given.split(",")] if given else None
 
 
 def plants_asked(plants, default: str) -> list[str]:

@@ -15,7 +15,6 @@ On a GPU each row also says whether those bytes fit the device's allocator limit
 from __future__ import annotations
 
 import math
-import os
 import re
 
 import jax
@@ -24,6 +23,8 @@ from bench.closed_loop import (
     _case_name,
     _compile,
     arm_chunk_asked,
+    batches_asked,
+    controllers_asked,
     error_text,
     memory_footprint,
     plants_asked,
@@ -72,17 +73,11 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     the device reports a limit, ``fits_device``. Defaults:
     the AIC on the sweep plant, 20 ticks, at 1M to 33.6M arms (8 and 1,024 with ``quick``);
     the environment variables of :func:`bench.closed_loop.run` choose others."""
-    env = os.environ.get
-    if controllers is None:
-        controllers = env("BENCH_CONTROLLERS", "aic").split(",")
+    controllers = controllers_asked(controllers, ["aic"])
     plants = plants_asked(plants, "sweep")
+    batches = batches_asked(batches)
     if batches is None:
-        given = env("BENCH_BATCHES")
-        batches = (
-            [int(b) for b in given.split(",")]
-            if given
-            else ([8, 1024] if quick else [2**20, 2**23, 2**24, 2**25])
-        )
+        batches = [8, 1024] if quick else [2**20, 2**23, 2**24, 2**25]
     n_steps = ticks_asked(20)
     limit = _device_limit()
     rows, errors = [], {}
