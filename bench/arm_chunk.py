@@ -25,9 +25,9 @@ import jax
 import numpy as np
 
 from bench.closed_loop import (
-    _case_name,
-    _compile,
     batches_asked,
+    case_name,
+    compile_timed,
     controllers_asked,
     error_text,
     memory_footprint,
@@ -83,7 +83,7 @@ def fresh_page_us(n_bytes: int = 1 << 28, repeats: int = 3) -> float | None:
 
 def _variant_name(name: str, batch: int, plant: str, chunk: int | None) -> str:
     """A variant's key in ``errors``: closed_loop's case name, ``@chunk<N>`` when chunked."""
-    return _case_name((name, batch, plant)) + (f"@chunk{chunk}" if chunk else "")
+    return case_name((name, batch, plant)) + (f"@chunk{chunk}" if chunk else "")
 
 
 def _variants(name: str, batch: int, plant: str, n_steps: int, chunks: list[int], errors: dict):
@@ -95,7 +95,7 @@ def _variants(name: str, batch: int, plant: str, n_steps: int, chunks: list[int]
         case = _variant_name(name, batch, plant, chunk)
         try:
             low, make_args, steps = prepare(name, batch, n_steps, plant, chunk)
-            comp, c_s = _compile(low)
+            comp, c_s = compile_timed(low)
             if isinstance(comp, Exception):
                 raise comp
         except Exception as e:  # an unknown controller, a missing model

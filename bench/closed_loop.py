@@ -217,7 +217,7 @@ def measure(
             **(memory_footprint(compiled, batch) or {})}  # fmt: skip
 
 
-def _compile(low) -> tuple:
+def compile_timed(low) -> tuple:
     """(compiled rollout or the exception raised, seconds)."""
     t0 = time.perf_counter()
     try:
@@ -227,7 +227,7 @@ def _compile(low) -> tuple:
 
 
 def _compile_all(lowered: dict) -> dict:
-    """{case: a future of :func:`_compile` of it}, compiled in threads, several at once. For
+    """{case: a future of :func:`compile_timed` of it}, compiled in threads, several at once. For
     a GPU host: the XLA compiles (CPU work, tens of seconds each for an MJX rollout) are most
     of a time-boxed device call, and the host has many idle cores. Tracing stays in the main
     thread (``lower``), only ``compile`` is threaded. Nothing waits for all of them: each
@@ -238,7 +238,7 @@ def _compile_all(lowered: dict) -> dict:
 
     workers = max(1, min(len(lowered), (os.cpu_count() or 2) // 2))
     ex = ThreadPoolExecutor(max_workers=workers)
-    futs = {k: ex.submit(_compile, v) for k, v in lowered.items()}
+    futs = {k: ex.submit(compile_timed, v) for k, v in lowered.items()}
     ex.shutdown(wait=False)  # queued compiles still run; nothing waits for all of them
     return futs
 
@@ -280,13 +280,13 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
             chunks[case] = arm_chunk_asked(b, name)
             lowered[case], make_args[case], steps[case] = prepare(name, b, n_steps, p, chunks[case])
         except Exception as e:  # a missing model
-            errors[_case_name(case)] = error_text(e)
+            errors[case_name(case)] = error_text(e)
     order = {case: i for i, case in enumerate(cases)}  # rows in the cases' order, as asked
     failed = {}  # (name, plant) -> the smallest batch that failed
     for case, (comp, c_s) in _compiled_in_turn(lowered, gpu):
         name, b, p = case
         if b > failed.get((name, p), b):  # out of memory at a smaller size: this one would too
-            errors[_case_name(case)] = f"not run: {name} failed at {failed[(name, p)]} arms"
+            errors[case_name(case)] = f"not run: {name} failed at {failed[(name, p)]} arms"
         else:
             try:
                 if isinstance(comp, Exception):
@@ -294,7 +294,7 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
                 args = make_args.pop(case)()
                 r = measure(name, b, comp, args, steps[case], c_s, p, chunks[case])
             except Exception as e:  # out of memory at the top batch sizes
-                errors[_case_name(case)] = error_text(e)
+                errors[case_name(case)] = error_text(e)
                 failed[(name, p)] = min(b, failed.get((name, p), b))
             else:
                 r["compile_parallel"] = gpu
@@ -316,7 +316,7 @@ def _compiled_in_turn(lowered: dict, gpu: bool):
     dispatch of a scan, so the busy host costs it little."""
     if not gpu:
         for case, low in lowered.items():
-            yield case, _compile(low)
+            yield case, compile_timed(low)
         return
     from concurrent.futures import as_completed
 
@@ -381,7 +381,8 @@ def error_text(e: BaseException) -> str:
     return f"{type(e).__name__}: {str(e)[:200]}"
 
 
-def _case_name(case: tuple) -> str:
+def case_name(case: tuple) -> str:
+    """A case's key in results: `name@batch`, plus `@plant` unless the plant is the table's."""
     name, b, p = case
     return f"{name}@{b}" + ("" if p == "table" else f"@{p}")
 

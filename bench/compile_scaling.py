@@ -20,10 +20,10 @@ import re
 import jax
 
 from bench.closed_loop import (
-    _case_name,
-    _compile,
     arm_chunk_asked,
     batches_asked,
+    case_name,
+    compile_timed,
     controllers_asked,
     error_text,
     memory_footprint,
@@ -84,14 +84,14 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     for name in controllers:
         for p in plants:
             for b in batches:
-                case = _case_name((name, b, p))
+                case = case_name((name, b, p))
                 chunk = arm_chunk_asked(b, name)
                 try:
                     low, _, steps = prepare(name, b, n_steps, p, chunk)
                 except Exception as e:  # an unknown controller, a missing model
                     errors[case] = error_text(e)
                     continue
-                comp, c_s = _compile(low)
+                comp, c_s = compile_timed(low)
                 if isinstance(comp, Exception):
                     errors[case] = error_text(comp)
                 else:
