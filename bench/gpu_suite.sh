@@ -12,6 +12,8 @@
 #                                        the memory limit, BENCH_STEPS ticks)
 #   bash bench/gpu_suite.sh OUT chunk    the closed loop in arm chunks to the memory limit (AIC,
 #                                        MAIC-GP, MAIC-VAE; attempt 26; CHUNK_SPECS picks)
+#   bash bench/gpu_suite.sh OUT limit    MAIC-GP (chunks) and MAIC-VAE (one vmap) to the memory
+#                                        limit, sizes by card (session 18's plan)
 #   bash bench/gpu_suite.sh OUT chunksize  one batch in one vmap and in chunks of several sizes,
 #                                        the same run (bench/arm_chunk.py; which chunk to use)
 #   bash bench/gpu_suite.sh OUT compile  compile time and bytes of the closed loop against batch
@@ -127,6 +129,24 @@ chunk)  # attempt 26: the closed loop in arm chunks inside one program, up to th
     done
     pack
   done
+  ;;
+limit)  # session 18's plan: MAIC-GP in chunks and MAIC-VAE as one vmap to the card's memory
+  # limit, sizes by card (the H100 holds 78 GiB, the H200 139). The remat pass off, so a
+  # program past the card fails at once as RESOURCE_EXHAUSTED, the row asked for, instead of
+  # compiling for minutes (session 17: MAIC-GP at 134M arms reached rematerialization and
+  # finished no row). MAIC-VAE with XLA:GPU's autotuners off: its compiles past 1,024 arms
+  # outlasted their boxes with them on (sessions 12 and 17). Each controller runs the `chunk`
+  # part into its own OUT/<dir> and $BENCH_TMP/<dir>, as both name their JSON alike;
+  # LIMIT_GP_S and LIMIT_VAE_S are their boxes (200 and 160 s), LIMIT_GP_SPEC and
+  # LIMIT_VAE_SPEC (CHUNK_SPECS syntax) replace the whole spec
+  export JAX_COMPILER_ENABLE_REMAT_PASS=${JAX_COMPILER_ENABLE_REMAT_PASS:-false}
+  if nvidia-smi -L 2>/dev/null | grep -q H200; then gp=67108864,134217728,268435456
+  else gp=33554432,67108864,134217728; fi
+  BENCH_TMP=$r/gp CHUNK_SPECS=${LIMIT_GP_SPEC:-maic-gp:${LIMIT_GP_S:-200}:sweep:8388608:10:$gp} \
+    bash "$0" "$out/gp" chunk
+  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_autotune_level=0" BENCH_TMP=$r/vae \
+    CHUNK_SPECS=${LIMIT_VAE_SPEC:-maic-vae:${LIMIT_VAE_S:-160}:table:1048576:200:1024,16384,65536} \
+    bash "$0" "$out/vae" chunk
   ;;
 chunksize)  # one batch: one vmap against chunks of several sizes, each ratio from this run
   run "${ARM_CHUNK_S:-250}" arm_chunk
