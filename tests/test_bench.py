@@ -15,6 +15,30 @@ def _scan_hlo(n: int) -> str:
     return f.lower(jnp.arange(16.0)).compile().as_text()
 
 
+def _run_gpu_suite(tmp_path, part: str, **env_vars: str):
+    """Run ``bash bench/gpu_suite.sh OUT <part>`` on this machine with ``env_vars`` (results in
+    ``tmp_path/r``, ``XLA_FLAGS`` and the remat setting cleared); returns OUT. The suite makes
+    the GPU figures on the device machine, where a broken script costs a device call."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "BENCH_TMP": str(tmp_path / "r"),
+        **env_vars,
+    }
+    env.pop("XLA_FLAGS", None)
+    env.pop("JAX_COMPILER_ENABLE_REMAT_PASS", None)
+    out = tmp_path / "out"
+    subprocess.run(["bash", "bench/gpu_suite.sh", str(out), part], cwd=root, env=env,
+                   check=True, capture_output=True, timeout=400)  # fmt: skip
+    return out
+
+
 def test_kernels_per_run_counts_a_loop_body_once_per_trip():
     a, b = kernels_per_run(_scan_hlo(7)), kernels_per_run(_scan_hlo(14))
     per_trip = (b - a) / 7
@@ -112,31 +136,13 @@ def test_an_out_of_memory_case_is_saved_at_once(monkeypatch, tmp_path):
 
 
 def test_the_gpu_suite_memory_part_records_its_compiler_settings(tmp_path):
-    # bench/gpu_suite.sh makes the GPU figures on the device machine, where a broken script
-    # costs a device call: its `mem` part, run here on a tiny case, must leave a result
-    # whose metadata says the remat pass and the autotuners were off (attempts 24 and 25)
+    # its `mem` part, run here on a tiny case, must leave a result whose metadata says the
+    # remat pass and the autotuners were off (attempts 24 and 25)
     import json
-    import os
-    import subprocess
-    import sys
     import tarfile
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parent.parent
-    env = {
-        **os.environ,
-        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
-        "BENCH_STEPS": "3",
-        "BENCH_CONTROLLERS": "plant-step",
-        "BENCH_BATCHES": "2",
-        "BENCH_PLANTS": "sweep",
-        "CLOSED_S": "300",
-        "BENCH_TMP": str(tmp_path / "r"),
-    }
-    env.pop("XLA_FLAGS", None)
-    out = tmp_path / "out"
-    subprocess.run(["bash", "bench/gpu_suite.sh", str(out), "mem"], cwd=root, env=env,
-                   check=True, capture_output=True, timeout=400)  # fmt: skip
+    out = _run_gpu_suite(tmp_path, "mem", BENCH_STEPS="3", BENCH_CONTROLLERS="plant-step",
+                         BENCH_BATCHES="2", BENCH_PLANTS="sweep", CLOSED_S="300")  # fmt: skip
     with tarfile.open(out / "results-mem.tgz") as tar:
         res = json.load(tar.extractfile("./closed_loop-cpu.json"))
     assert [r["batch"] for r in res["throughput"]] == [2]
@@ -189,27 +195,35 @@ def test_the_gpu_suite_chunk_part_names_each_controllers_result(tmp_path):
     # the `chunk` part (attempt 26) runs one closed loop per controller in arm chunks; each
     # result must survive the next under its own name, its rows saying they were chunked
     import json
-    import os
-    import subprocess
-    import sys
     import tarfile
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parent.parent
-    env = {
-        **os.environ,
-        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
-        "CHUNK_SPECS": "aic:300:sweep:4:10:10 plant-step:300:sweep:4:10:2",
-        "BENCH_TMP": str(tmp_path / "r"),
-    }
-    out = tmp_path / "out"
-    subprocess.run(["bash", "bench/gpu_suite.sh", str(out), "chunk"], cwd=root, env=env,
-                   check=True, capture_output=True, timeout=400)  # fmt: skip
+    specs = "aic:300:sweep:4:10:10 plant-step:300:sweep:4:10:2"
+    out = _run_gpu_suite(tmp_path, "chunk", CHUNK_SPECS=specs)
     with tarfile.open(out / "results-chunk.tgz") as tar:
         aic = json.load(tar.extractfile("./closed_loop_chunk_aic-cpu.json"))
         plant = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
     assert [(r["batch"], r["arm_chunk"]) for r in aic["throughput"]] == [(10, 4)]
     assert [r["batch"] for r in plant["throughput"]] == [2] and not plant["errors"]
+
+
+def test_the_gpu_suite_limit_part_keeps_each_controllers_result_and_its_settings(tmp_path):
+    # the `limit` part runs the `chunk` part twice (MAIC-GP, then MAIC-VAE with the
+    # autotuners off); both name their JSON alike, so each must land in its own folder with
+    # the remat pass off in both and the autotune flag only in the second's
+    import json
+    import tarfile
+
+    out = _run_gpu_suite(tmp_path, "limit", LIMIT_GP_SPEC="plant-step:300:sweep:4:3:2",
+                         LIMIT_VAE_SPEC="plant-step:300:sweep:4:3:4")  # fmt: skip
+    res = {}
+    for part in ("gp", "vae"):
+        with tarfile.open(out / part / "results-chunk.tgz") as tar:
+            res[part] = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
+    assert [r["batch"] for r in res["gp"]["throughput"]] == [2]
+    assert [r["batch"] for r in res["vae"]["throughput"]] == [4]
+    assert res["gp"]["compiler_remat_pass"] is False is res["vae"]["compiler_remat_pass"]
+    assert "autotune" not in res["gp"].get("xla_flags", "")
+    assert "--xla_gpu_autotune_level=0" in res["vae"]["xla_flags"]
 
 
 def test_the_arm_chunk_benchmark_compares_each_chunk_with_one_vmap(monkeypatch):
