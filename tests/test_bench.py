@@ -191,39 +191,29 @@ def test_arm_chunk_asked_reads_bench_arm_chunk(monkeypatch):
         arm_chunk_asked(4096, "aic")
 
 
-def test_the_gpu_suite_chunk_part_names_each_controllers_result(tmp_path):
-    # the `chunk` part (attempt 26) runs one closed loop per controller in arm chunks; each
-    # result must survive the next under its own name, its rows saying they were chunked
+def test_the_gpu_suite_limit_part_keeps_each_controllers_result_and_its_settings(tmp_path):
+    # the `limit` part runs the `chunk` part (attempt 26: one closed loop per controller in
+    # arm chunks) twice, MAIC-GP's specs, then MAIC-VAE's with the autotuners off. Each
+    # controller's result must survive the next under its own name, its rows saying they
+    # were chunked; the two runs name their JSON alike, so each must land in its own
+    # folder, with the remat pass off in both and the autotune flag only in the second's
     import json
     import tarfile
 
-    specs = "aic:300:sweep:4:10:10 plant-step:300:sweep:4:10:2"
-    out = _run_gpu_suite(tmp_path, "chunk", CHUNK_SPECS=specs)
-    with tarfile.open(out / "results-chunk.tgz") as tar:
+    out = _run_gpu_suite(tmp_path, "limit",
+                         LIMIT_GP_SPEC="aic:300:sweep:4:10:10 plant-step:300:sweep:4:10:2",
+                         LIMIT_VAE_SPEC="plant-step:300:sweep:4:3:4")  # fmt: skip
+    with tarfile.open(out / "gp" / "results-chunk.tgz") as tar:
         aic = json.load(tar.extractfile("./closed_loop_chunk_aic-cpu.json"))
         plant = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
+    with tarfile.open(out / "vae" / "results-chunk.tgz") as tar:
+        second = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
     assert [(r["batch"], r["arm_chunk"]) for r in aic["throughput"]] == [(10, 4)]
     assert [r["batch"] for r in plant["throughput"]] == [2] and not plant["errors"]
-
-
-def test_the_gpu_suite_limit_part_keeps_each_controllers_result_and_its_settings(tmp_path):
-    # the `limit` part runs the `chunk` part twice (MAIC-GP, then MAIC-VAE with the
-    # autotuners off); both name their JSON alike, so each must land in its own folder with
-    # the remat pass off in both and the autotune flag only in the second's
-    import json
-    import tarfile
-
-    out = _run_gpu_suite(tmp_path, "limit", LIMIT_GP_SPEC="plant-step:300:sweep:4:3:2",
-                         LIMIT_VAE_SPEC="plant-step:300:sweep:4:3:4")  # fmt: skip
-    res = {}
-    for part in ("gp", "vae"):
-        with tarfile.open(out / part / "results-chunk.tgz") as tar:
-            res[part] = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
-    assert [r["batch"] for r in res["gp"]["throughput"]] == [2]
-    assert [r["batch"] for r in res["vae"]["throughput"]] == [4]
-    assert res["gp"]["compiler_remat_pass"] is False is res["vae"]["compiler_remat_pass"]
-    assert "autotune" not in res["gp"].get("xla_flags", "")
-    assert "--xla_gpu_autotune_level=0" in res["vae"]["xla_flags"]
+    assert [r["batch"] for r in second["throughput"]] == [4]
+    assert aic["compiler_remat_pass"] is False is second["compiler_remat_pass"]
+    assert "autotune" not in aic.get("xla_flags", "")
+    assert "--xla_gpu_autotune_level=0" in second["xla_flags"]
 
 
 def test_the_arm_chunk_benchmark_compares_each_chunk_with_one_vmap(monkeypatch):
