@@ -42,6 +42,15 @@ nvidia-smi -L
 python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 pack() { tar czf "$out/results-$part.tgz" -C "$r" .; }
 run() { local t=$1; shift; echo "== $* ($(date +%T))"; timeout "$t" python3 -m bench --out "$r" --only "$@" 2>&1 | grep -v "^  "; pack; }
+# XLA_FLAGS with XLA:GPU's autotuners off (attempt 25), unless it names one already; the
+# fusion autotuner's flag only where this jaxlib knows it (XLA aborts on an unknown flag)
+autotuners_off() {
+  local f="--xla_gpu_autotune_level=0 --xla_gpu_experimental_enable_fusion_autotuner=false"
+  if [[ "${XLA_FLAGS:-}" == *autotune* ]]; then echo "$XLA_FLAGS"; return; fi
+  XLA_FLAGS="$f" python3 -c "import jax.numpy as j; j.ones(1).block_until_ready()" \
+    > /dev/null 2>&1 || f="--xla_gpu_autotune_level=0"
+  echo "${XLA_FLAGS:+$XLA_FLAGS }$f"
+}
 [ "$part" = c ] && : "${SEARCH_S:=300}"  # part c leaves time for its closed loop
 # PROBE=N: every N s, log GPU memory, the busiest threads of the benchmark's Python and, with
 # XLA_FLAGS="--xla_dump_to=DIR --xla_dump_hlo_module_re=jit_run" (the rollout), DIR's newest
@@ -97,19 +106,13 @@ big|mem)  # plant + AIC at the largest batches (the 1000x target; mem: the memor
   # mem: XLA's rematerialization pass off, so a program past the card's memory fails at
   # once (RESOURCE_EXHAUSTED, the row asked for) instead of compiling for minutes (session
   # 11's H100: AIC at 16.8M and 33.6M arms had not compiled after 160 s, 8.4M took 22 s)
-  # mem, attempt 25: XLA:GPU's autotuners off too, unless XLA_FLAGS names one (session 12:
-  # compiles past 8.4M arms outlast their box with the remat pass off, and an autotuner is
-  # what asks for batch-sized buffers while compiling); the fusion autotuner's flag only
-  # where this jaxlib knows it (XLA aborts on an unknown flag)
+  # mem, attempt 25: XLA:GPU's autotuners off too (session 12: compiles past 8.4M arms
+  # outlast their box with the remat pass off, and an autotuner is what asks for
+  # batch-sized buffers while compiling)
   if [ "$part" = mem ]; then
     export JAX_COMPILER_ENABLE_REMAT_PASS=${JAX_COMPILER_ENABLE_REMAT_PASS:-false}
-    if [[ "${XLA_FLAGS:-}" != *autotune* ]]; then
-      f="--xla_gpu_autotune_level=0 --xla_gpu_experimental_enable_fusion_autotuner=false"
-      XLA_FLAGS="$f" python3 -c "import jax.numpy as j; j.ones(1).block_until_ready()" \
-        > /dev/null 2>&1 || f="--xla_gpu_autotune_level=0"
-      export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$f"
-      echo "XLA_FLAGS=$XLA_FLAGS"
-    fi
+    XLA_FLAGS=$(autotuners_off); export XLA_FLAGS
+    echo "XLA_FLAGS=$XLA_FLAGS"
   fi
   BENCH_CONTROLLERS=${BENCH_CONTROLLERS:-aic} BENCH_BATCHES=${BENCH_BATCHES:-131072,262144} \
     BENCH_PLANTS=${BENCH_PLANTS:-table,sweep} run "${CLOSED_S:-500}" closed_loop
@@ -144,7 +147,7 @@ limit)  # session 18's plan: MAIC-GP in chunks and MAIC-VAE as one vmap to the c
   else gp=33554432,67108864,134217728; fi
   BENCH_TMP=$r/gp CHUNK_SPECS=${LIMIT_GP_SPEC:-maic-gp:${LIMIT_GP_S:-200}:sweep:8388608:10:$gp} \
     bash "$0" "$out/gp" chunk
-  XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_autotune_level=0" BENCH_TMP=$r/vae \
+  XLA_FLAGS=$(autotuners_off) BENCH_TMP=$r/vae \
     CHUNK_SPECS=${LIMIT_VAE_SPEC:-maic-vae:${LIMIT_VAE_S:-160}:table:1048576:200:1024,16384,65536} \
     bash "$0" "$out/vae" chunk
   ;;
