@@ -191,6 +191,14 @@ def test_init_fits_the_first_reading(model):
     np.testing.assert_array_equal(st.tau, 0.0)
 
 
+def test_var_v_is_calibrated_at_the_papers_rates_whatever_is_overridden(model):
+    # an overridden k_v must scale the image term, not be cancelled by a re-calibrated var_v
+    p, q = mv.make_params(model), mv.make_params(model, k_v=0.4, var_q=1.0)
+    assert (q.k_v, q.var_q) == (0.4, 1.0)
+    assert p.var_v == q.var_v == q.var_vd == pytest.approx(mv.image_variance(model))
+    assert mv.image_variance(model, k_v=0.4) == pytest.approx(2 * p.var_v)
+
+
 def test_bad_params_and_images_are_refused(model):
     with pytest.raises(ValueError, match="var_v must be > 0"):
         mv.make_params(model, var_v=0.0)

@@ -68,11 +68,14 @@ SENSES_BY_FACTORY: dict[str, tuple[str, ...]] = {"ablated_params": ()}
 #: Camera rate: ticks between camera frames / visual updates (20 ticks = 50 Hz at 1 kHz).
 #: Must divide 10 or be a multiple of 10 (the rollout's log period).
 SLOW_EVERY: int = 20
-#: Where :func:`default_params` looks for the trained MVAE (env ``MAIC_JAX_MVAE`` wins).
 #: Curvature of the image term relative to the joints term (see :func:`image_variance`).
 IMAGE_RATIO = 0.5
+#: The paper's joint-sense variance and the rates of the joints and image terms: the
+#: defaults of :func:`make_params` and the values :func:`image_variance` calibrates var_v at.
+PAPER_VAR_Q, PAPER_K_Q, PAPER_K_V = 3.0, 18.67, 0.2
 #: Gauss-Newton steps fitting z to the first joint reading in :func:`init`.
 INIT_ITERS = 20
+#: Where :func:`default_params` looks for the trained MVAE (env ``MAIC_JAX_MVAE`` wins).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "mvae"
 
 
@@ -152,9 +155,9 @@ def latent_gain(
 def image_variance(
     model: mvae.Model,
     ratio: float = IMAGE_RATIO,
-    var_q: float = 3.0,
-    k_q: float = 18.67,
-    k_v: float = 0.2,
+    var_q: float = PAPER_VAR_Q,
+    k_q: float = PAPER_K_Q,
+    k_v: float = PAPER_K_V,
     traces: tuple | None = None,
 ) -> float:
     """var_v such that the image term's curvature in z is ``ratio`` times the joints term's:
@@ -172,19 +175,25 @@ def image_variance(
 
 def make_params(model: mvae.Model, **overrides) -> Params:
     """Params for a trained MVAE: the paper's variances and rates (k_a: the authors'
-    code's 900), var_v from :func:`image_variance`; ``overrides`` replace any field."""
+    code's 900), var_v from :func:`image_variance`; ``overrides`` replace any field.
+
+    var_v (and var_vd) stay calibrated at the paper's var_q, k_q and k_v when those are
+    overridden: an override of k_v then scales the image term, as a user asking for it
+    expects, instead of being cancelled by a re-calibrated var_v. To keep the curvature
+    ratio at other values, pass ``var_v=image_variance(model, var_q=..., k_q=..., k_v=...)``.
+    """
     traces = goal_traces(model)  # one decoder-Jacobian pass for var_v and gamma
     var_v = image_variance(model, traces=traces)
     p = Params(
         model=model,
-        var_q=3.0,
+        var_q=PAPER_VAR_Q,
         var_dq=3.0,
         var_mu=5.0,
         var_dmu=5.0,
         var_v=var_v,
         var_vd=var_v,
-        k_q=18.67,
-        k_v=0.2,
+        k_q=PAPER_K_Q,
+        k_v=PAPER_K_V,
         k_mu=18.67,
         k_a=900.0,
         latent_gain=latent_gain(model, traces=traces),
