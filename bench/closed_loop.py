@@ -285,25 +285,24 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
     failed = {}  # (name, plant) -> the smallest batch that failed
     for case, (comp, c_s) in _compiled_in_turn(lowered, gpu):
         name, b, p = case
-        if b > failed.get((name, p), b):  # out of memory at a smaller size: this one would too
-            errors[case_name(case)] = f"not run: {name} failed at {failed[(name, p)]} arms"
-        else:
-            try:
-                if isinstance(comp, Exception):
-                    raise comp
-                args = make_args.pop(case)()
-                r = measure(name, b, comp, args, steps[case], c_s, p, chunks[case])
-            except Exception as e:  # out of memory at the top batch sizes
-                errors[case_name(case)] = error_text(e)
-                failed[(name, p)] = min(b, failed.get((name, p), b))
-            else:
-                r["compile_parallel"] = gpu
-                r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]
-                rows.append(r)
-                rows.sort(key=lambda row: order[(row["controller"], row["batch"], row["plant"])])
-        # after every case, a row or an error alike: a time box may end before the next one
-        # finishes, and an out-of-memory error is the figure a memory-limit call is after
-        save_partial("closed_loop", _result(rows, bases, errors, n_steps))
+        try:
+            if b > failed.get((name, p), b):  # out of memory at a smaller size: so would this
+                errors[case_name(case)] = f"not run: {name} failed at {failed[(name, p)]} arms"
+                continue
+            if isinstance(comp, Exception):
+                raise comp
+            r = measure(name, b, comp, make_args.pop(case)(), steps[case], c_s, p, chunks[case])
+            r["compile_parallel"] = gpu
+            r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]
+            rows.append(r)
+            rows.sort(key=lambda row: order[(row["controller"], row["batch"], row["plant"])])
+        except Exception as e:  # out of memory at the top batch sizes
+            errors[case_name(case)] = error_text(e)
+            failed[(name, p)] = min(b, failed.get((name, p), b))
+        finally:
+            # after every case, a row or an error alike: a time box may end before the next
+            # one finishes, and an out-of-memory error is the figure a memory-limit call is after
+            save_partial("closed_loop", _result(rows, bases, errors, n_steps))
     return _result(rows, bases, errors, n_steps)
 
 
