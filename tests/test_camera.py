@@ -1,5 +1,6 @@
-"""The two image paths agree on the robot's silhouette; the in-loop camera runs under
-jit/vmap; a missing OpenGL backend gives a clear message and the in-loop path still works."""
+"""The two image paths agree on the robot's silhouette; each ray-primitive closed form
+equals C MuJoCo's mj_ray; the in-loop camera runs under jit/vmap; a missing OpenGL backend
+gives a clear message and the in-loop path still works."""
 
 from __future__ import annotations
 
@@ -117,3 +118,49 @@ def test_bad_camera_inputs():
         camera_lib.make_camera(camera="nope")
     with pytest.raises(ValueError, match=">= 8 pixels"):
         camera_lib.make_camera(size=4)
+
+
+@pytest.mark.parametrize("kind", ["capsule", "cylinder", "sphere"])
+def test_ray_hits_equal_c_mujocos_mj_ray(kind):
+    # the in-loop camera's closed forms against C MuJoCo's own ray caster, for each
+    # primitive it draws (the bundled Panda has only capsules): distance and geom per ray,
+    # rays aimed at the geoms so that bodies, ends and misses all occur
+    import mujoco
+
+    rng = np.random.default_rng({"capsule": 0, "cylinder": 1, "sphere": 2}[kind])
+    size = '"0.1"' if kind == "sphere" else '"0.08 0.15"'
+    angles = rng.uniform(-90, 90, (3, 2))
+    geoms = "".join(
+        f'<geom type="{kind}" size={size} pos="{x} 0 0" euler="{a} {b} 0"/>'
+        for x, (a, b) in zip((-0.3, 0.0, 0.3), angles, strict=True)
+    )
+    m = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{geoms}</worldbody></mujoco>")
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    origin = np.array([0.1, -1.2, 0.3])
+    aims = rng.uniform([-0.5, -0.2, -0.3], [0.5, 0.2, 0.3], (400, 3))
+    rays = aims - origin
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+
+    axis = d.geom_xmat.reshape(-1, 3, 3)[:, :, 2]
+    half = m.geom_size[:, 1] if kind != "sphere" else np.zeros(m.ngeom)
+    ends_a, ends_b = d.geom_xpos - half[:, None] * axis, d.geom_xpos + half[:, None] * axis
+    o, r = jnp.asarray(origin), jnp.asarray(m.geom_size[:, 0])
+    if kind == "sphere":
+        t = camera_lib._hit_spheres(o, jnp.asarray(rays), jnp.asarray(d.geom_xpos), r)
+    else:
+        hit = camera_lib._hit_capsules if kind == "capsule" else camera_lib._hit_cylinders
+        t = hit(o, jnp.asarray(rays), jnp.asarray(ends_a), jnp.asarray(ends_b), r)
+    t = np.asarray(t)
+
+    geom_id = np.zeros(1, np.int32)
+    ref_t, ref_g = [], []
+    for ray in rays:
+        ref_t.append(mujoco.mj_ray(m, d, origin, ray, None, 1, -1, geom_id))
+        ref_g.append(geom_id[0])
+    ref_t, ref_g = np.asarray(ref_t), np.asarray(ref_g)
+    hit_ref = ref_t >= 0
+    assert 0.1 < hit_ref.mean() < 0.9  # both hits and misses are compared
+    np.testing.assert_array_equal(np.isfinite(t.min(1)), hit_ref)
+    np.testing.assert_allclose(t.min(1)[hit_ref], ref_t[hit_ref], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(t.argmin(1)[hit_ref], ref_g[hit_ref])

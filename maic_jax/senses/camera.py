@@ -9,7 +9,8 @@ Two paths that agree on the robot's silhouette (``tests/test_camera.py``: IoU >=
   intersection ourselves rather than call ``mjx.ray`` because for our few primitives the
   closed forms are a handful of fused vector ops over (pixels, geoms), several times cheaper
   than ``mjx.ray``'s general per-geom-type dispatch (measured in ``bench/vae.py``), and they
-  also give the surface normal needed for shading.
+  also give the surface normal needed for shading. Each closed form's distance and geom
+  equal C MuJoCo's ``mj_ray`` (``tests/test_camera.py``).
 - **the MuJoCo renderer** (:func:`render`): OpenGL offscreen through ``mujoco.Renderer``,
   for data sets and pictures. Needs an OpenGL backend chosen *before* ``mujoco`` is
   imported: ``MUJOCO_GL=egl`` (Mesa's libEGL; Debian: ``libegl1``) or ``MUJOCO_GL=osmesa``
@@ -161,65 +162,75 @@ def camera_geometry(
     )
 
 
-def _hit_capsules(o, d, a, b, r):
-    """Nearest ray parameter of each (ray, capsule) pair, closed form.
+class _Body(NamedTuple):
+    """The side of the finite cylinder about segment ab, for each (ray, geom) pair (P, G)."""
 
-    o: (3,) ray origin; d: (P, 3) unit rays; a, b: (G, 3) axis end points; r: (G,).
-    Returns t (P, G) (inf: miss). The infinite cylinder ``|(p - a) x ba|^2 = r^2 |ba|^2``
-    is kept where ``0 < (p - a).ba < |ba|^2``, else the end sphere on that side. Every
-    (P, G) quantity is a matmul with ``d`` or an elementwise op: no (P, G, 3) arrays.
-    """
+    t: Array  # nearest ray parameter on the infinite cylinder
+    hit: Array  # that hit lies between the end planes
+    h: Array  # the quadratic's discriminant (>= 0: the ray meets the infinite cylinder)
+    y: Array  # (p - a).ba at the hit: < 0 past a, > |ba|^2 past b
+    sh: Array  # sqrt(max(h, 0))
+    qa: Array
+    qb: Array
+    baba: Array  # (G,) |ba|^2
+    baoa: Array  # (G,) (o - a).ba
+    bard: Array  # d.ba
+    rdoa: Array  # d.(o - a)
+    oaoa: Array  # (G,) |o - a|^2
+
+
+def _cylinder_body(o, d, a, b, r) -> _Body:
+    """The infinite cylinder ``|(p - a) x ba|^2 = r^2 |ba|^2`` hit by ``p = o + t d``, kept
+    where ``0 < (p - a).ba < |ba|^2``: the quadratic ``qa t^2 + 2 qb t + qc = 0``. Shared
+    by capsules and closed cylinders, which differ only at their ends. Every (P, G) quantity
+    is a matmul with ``d`` or an elementwise op: no (P, G, 3) arrays."""
     ba = b - a
     oa = o - a
-    ob = o - b
     baba = jnp.sum(ba * ba, -1)
     baoa = jnp.sum(oa * ba, -1)
     oaoa = jnp.sum(oa * oa, -1)
-    obob = jnp.sum(ob * ob, -1)
     bard = d @ ba.T
     rdoa = d @ oa.T
-    rdob = d @ ob.T
     qa = baba - bard**2
     qb = baba * rdoa - baoa * bard
     qc = baba * oaoa - baoa**2 - r**2 * baba
     h = qb**2 - qa * qc
     sh = jnp.sqrt(jnp.maximum(h, 0.0))
-    t_body = (-qb - sh) / jnp.where(qa > 1e-12, qa, 1.0)
-    y = baoa + t_body * bard
-    body = (h >= 0) & (qa > 1e-12) & (y > 0) & (y < baba)
-    at_a = y <= 0  # the end sphere on the side of the infinite-cylinder hit
-    b2 = jnp.where(at_a, rdoa, rdob)
-    h2 = b2**2 - (jnp.where(at_a, oaoa, obob) - r**2)
+    t = (-qb - sh) / jnp.where(qa > 1e-12, qa, 1.0)
+    y = baoa + t * bard
+    hit = (h >= 0) & (qa > 1e-12) & (y > 0) & (y < baba)
+    return _Body(t, hit, h, y, sh, qa, qb, baba, baoa, bard, rdoa, oaoa)
+
+
+def _hit_capsules(o, d, a, b, r):
+    """Nearest ray parameter of each (ray, capsule) pair, closed form.
+
+    o: (3,) ray origin; d: (P, 3) unit rays; a, b: (G, 3) axis end points; r: (G,).
+    Returns t (P, G) (inf: miss). The body (:func:`_cylinder_body`) where the ray meets it
+    between the end planes, else the end sphere on the side of the infinite-cylinder hit.
+    """
+    body = _cylinder_body(o, d, a, b, r)
+    ob = o - b
+    at_a = body.y <= 0
+    b2 = jnp.where(at_a, body.rdoa, d @ ob.T)
+    h2 = b2**2 - (jnp.where(at_a, body.oaoa, jnp.sum(ob * ob, -1)) - r**2)
     t_cap = -b2 - jnp.sqrt(jnp.maximum(h2, 0.0))
-    cap = (h >= 0) & ~body & (h2 >= 0)
-    t = jnp.where(body, t_body, jnp.where(cap, t_cap, jnp.inf))
+    cap = (body.h >= 0) & ~body.hit & (h2 >= 0)
+    t = jnp.where(body.hit, body.t, jnp.where(cap, t_cap, jnp.inf))
     return jnp.where(t > 0, t, jnp.inf)
 
 
 def _hit_cylinders(o, d, a, b, r):
     """Nearest ray parameter of each (ray, closed cylinder) pair; shapes as capsules.
 
-    Body as for a capsule; the flat caps are the planes ``(p - a).ca = 0`` and ``|ca|^2``.
+    The body as for a capsule; the flat caps are the planes ``(p - a).ba = 0`` and
+    ``|ba|^2``, hit inside the radius where the quadratic there is below the discriminant.
     """
-    ca = b - a
-    oc = o - a
-    caca = jnp.sum(ca * ca, -1)
-    caoc = jnp.sum(oc * ca, -1)
-    ococ = jnp.sum(oc * oc, -1)
-    card = d @ ca.T
-    rdoc = d @ oc.T
-    qa = caca - card**2
-    qb = caca * rdoc - caoc * card
-    qc = caca * ococ - caoc**2 - r**2 * caca
-    h = qb**2 - qa * qc
-    sh = jnp.sqrt(jnp.maximum(h, 0.0))
-    t_body = (-qb - sh) / jnp.where(qa > 1e-12, qa, 1.0)
-    y = caoc + t_body * card
-    body = (h >= 0) & (qa > 1e-12) & (y > 0) & (y < caca)
-    safe_card = jnp.where(jnp.abs(card) > 1e-12, card, 1e-12)
-    t_cap = (jnp.where(y < 0, 0.0, caca) - caoc) / safe_card
-    cap = (h >= 0) & ~body & (jnp.abs(qb + qa * t_cap) < sh)
-    t = jnp.where(body, t_body, jnp.where(cap, t_cap, jnp.inf))
+    body = _cylinder_body(o, d, a, b, r)
+    safe_bard = jnp.where(jnp.abs(body.bard) > 1e-12, body.bard, 1e-12)
+    t_cap = (jnp.where(body.y < 0, 0.0, body.baba) - body.baoa) / safe_bard
+    cap = (body.h >= 0) & ~body.hit & (jnp.abs(body.qb + body.qa * t_cap) < body.sh)
+    t = jnp.where(body.hit, body.t, jnp.where(cap, t_cap, jnp.inf))
     return jnp.where(t > 0, t, jnp.inf)
 
 
