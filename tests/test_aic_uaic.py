@@ -326,9 +326,11 @@ def test_runner_with_the_model_folded_in_equals_the_model_passed():
 def test_runner_in_arm_chunks_equals_one_vmap_over_every_arm():
     # arm_chunk splits the arms inside the one program (attempt 26): 10 arms in chunks of 4
     # are two full chunks and a remainder of 2. A gain sweep's per-arm params are split with
-    # the arms; shared params are closed over (the same gains stacked must give the same)
+    # the arms; shared params are closed over (the same gains stacked must give the same),
+    # here in chunks of 5: no remainder. The sweeps' plant (no joint-limit constraint):
+    # its programs compile faster, and the chunks' bookkeeping does not depend on the plant
     sc = scen.get("vanilla", hold_s=0.05, transient_s=0.025)
-    plant = scen.build_plant(sc)
+    plant = scen.build_plant(sc, limit_constraint=False)
     dtype = plant.model.opt.timestep.dtype
     ctrl = controllers.get("aic")
     tm = rollout.timing(sc, plant.dt, 0.06)
@@ -340,7 +342,7 @@ def test_runner_in_arm_chunks_equals_one_vmap_over_every_arm():
     goals, q0 = rollout.make_goals(sc, (), dtype), jnp.asarray(sc.start, dtype)
     whole = rollout.make_runner(plant, ctrl, tm, log=False, params_in_axes=0)
     per_arm = rollout.make_runner(plant, ctrl, tm, log=False, params_in_axes=0, arm_chunk=4)
-    shared = rollout.make_runner(plant, ctrl, tm, log=False, arm_chunk=4)
+    shared = rollout.make_runner(plant, ctrl, tm, log=False, arm_chunk=5)
     # the same arithmetic per arm; XLA may fuse a chunk's shapes differently (rounding)
     close = partial(np.testing.assert_allclose, rtol=1e-12, atol=1e-15)
     # (params of the one-vmap run, the chunked runner, its params)

@@ -124,8 +124,13 @@ def test_an_out_of_memory_case_is_saved_at_once(monkeypatch, tmp_path):
     def out_of_memory(*args, **kwargs):
         raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate")
 
+    class Lowered:  # the case's program is never run, so none is compiled (30 s on CI)
+        def compile(self):
+            return "compiled"
+
     monkeypatch.setenv("BENCH_STEPS", "5")
     monkeypatch.setenv("BENCH_PARTIAL_DIR", str(tmp_path))
+    monkeypatch.setattr(closed_loop, "prepare", lambda *a: (Lowered(), lambda: (), 5))
     monkeypatch.setattr(closed_loop, "measure", out_of_memory)
     res = closed_loop.run(quick=True, controllers=("plant-step",), batches=[2, 4], plants=["sweep"])
     assert res["throughput"] == []
@@ -201,14 +206,14 @@ def test_the_gpu_suite_limit_part_keeps_each_controllers_result_and_its_settings
     import tarfile
 
     out = _run_gpu_suite(tmp_path, "limit",
-                         LIMIT_GP_SPEC="aic:300:sweep:4:10:10 plant-step:300:sweep:4:10:2",
+                         LIMIT_GP_SPEC="aic:300:sweep:4:10:8 plant-step:300:sweep:4:10:2",
                          LIMIT_VAE_SPEC="plant-step:300:sweep:4:3:4")  # fmt: skip
     with tarfile.open(out / "gp" / "results-chunk.tgz") as tar:
         aic = json.load(tar.extractfile("./closed_loop_chunk_aic-cpu.json"))
         plant = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
     with tarfile.open(out / "vae" / "results-chunk.tgz") as tar:
         second = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
-    assert [(r["batch"], r["arm_chunk"]) for r in aic["throughput"]] == [(10, 4)]
+    assert [(r["batch"], r["arm_chunk"]) for r in aic["throughput"]] == [(8, 4)]
     assert [r["batch"] for r in plant["throughput"]] == [2] and not plant["errors"]
     assert [r["batch"] for r in second["throughput"]] == [4]
     assert aic["compiler_remat_pass"] is False is second["compiler_remat_pass"]
