@@ -250,3 +250,28 @@ def test_the_arm_chunk_benchmark_compares_each_chunk_with_one_vmap(monkeypatch):
     monkeypatch.setenv("BENCH_ARM_CHUNKS", "16,0")
     with pytest.raises(ValueError, match="BENCH_ARM_CHUNKS"):
         arm_chunk.run(quick=True)
+
+
+def test_the_committed_benchmarks_page_is_what_the_committed_results_render_to(tmp_path):
+    # docs/benchmarks.md is generated (from bench/results/*.json and docs/performance.md):
+    # a hand edit, or a result or narrative change without a re-render, shows up here, and
+    # rendering twice must give the same bytes (a page that changes on every render hides
+    # real changes in its diff)
+    from pathlib import Path
+
+    from bench import render
+
+    root = Path(__file__).resolve().parent.parent
+    pages = []
+    for i in range(2):
+        page = tmp_path / str(i) / "benchmarks.md"
+        render.render(root / "bench" / "results", page)
+        pages.append((page.read_bytes(), (page.parent / "img" / "throughput.png").read_bytes()))
+    assert pages[0] == pages[1], "two renders of the same results differ"
+    committed = (root / "docs" / "benchmarks.md").read_bytes()
+    assert pages[0][0] == committed, (
+        "docs/benchmarks.md is not what bench/results renders to: run "
+        "`PYTHONPATH=. python -m bench --render-only`"
+    )
+    # the committed plot is not compared: its bytes depend on the matplotlib and FreeType
+    # versions installed, which pyproject.toml does not pin
