@@ -126,7 +126,7 @@ chunk)  # attempt 26: the closed loop in arm chunks inside one program, up to th
   # CHUNK_SPECS: space-separated controller:box_s:plant:arms_a_chunk:ticks:batches; each
   # controller's JSON is renamed closed_loop_chunk_<controller>[_partial]-<platform>.json
   specs=${CHUNK_SPECS:-"aic:180:sweep:8388608:10:8388608,33554432,134217728,1073741824
-    maic-gp:200:sweep:8388608:10:8388608,33554432,134217728,1073741824
+    maic-gp:200:sweep:2097152:10:8388608,33554432,134217728,1073741824
     maic-vae:150:table:1024:200:1024,4096,16384,65536"}
   for spec in $specs; do
     IFS=: read -r c t p n s b <<< "$spec"
@@ -146,11 +146,13 @@ limit)  # session 18's plan: MAIC-GP in chunks and MAIC-VAE as one vmap to the c
   # outlasted their boxes with them on (sessions 12 and 17). Each controller runs the `chunk`
   # part into its own OUT/<dir> and $BENCH_TMP/<dir>, as both name their JSON alike;
   # LIMIT_GP_S and LIMIT_VAE_S are their boxes (200 and 160 s), LIMIT_GP_SPEC and
-  # LIMIT_VAE_SPEC (CHUNK_SPECS syntax) replace the whole spec
+  # LIMIT_VAE_SPEC (CHUNK_SPECS syntax) replace the whole spec. MAIC-GP's chunk is 2,097,152
+  # arms: in chunks of 8,388,608 its GP kernel temporaries, f32[chunk, 500] at 15.64 GiB each,
+  # ran an H100 out of memory at 33.6M arms (session 33), where chunks of 2,097,152 ran 67.1M
   export JAX_COMPILER_ENABLE_REMAT_PASS=${JAX_COMPILER_ENABLE_REMAT_PASS:-false}
   if nvidia-smi -L 2>/dev/null | grep -q H200; then gp=67108864,134217728,268435456
   else gp=33554432,67108864,134217728; fi
-  BENCH_TMP=$r/gp CHUNK_SPECS=${LIMIT_GP_SPEC:-maic-gp:${LIMIT_GP_S:-200}:sweep:8388608:10:$gp} \
+  BENCH_TMP=$r/gp CHUNK_SPECS=${LIMIT_GP_SPEC:-maic-gp:${LIMIT_GP_S:-200}:sweep:2097152:10:$gp} \
     bash "$0" "$out/gp" chunk
   XLA_FLAGS=$(autotuners_off) BENCH_TMP=$r/vae \
     CHUNK_SPECS=${LIMIT_VAE_SPEC:-maic-vae:${LIMIT_VAE_S:-160}:table:1048576:200:1024,16384,65536} \
