@@ -148,7 +148,8 @@ limit)  # session 18's plan: MAIC-GP in chunks and MAIC-VAE as one vmap to the c
   # LIMIT_GP_S and LIMIT_VAE_S are their boxes (200 and 160 s), LIMIT_GP_SPEC and
   # LIMIT_VAE_SPEC (CHUNK_SPECS syntax) replace the whole spec. MAIC-GP's chunk is 2,097,152
   # arms: in chunks of 8,388,608 its GP kernel temporaries, f32[chunk, 500] at 15.64 GiB each,
-  # ran an H100 out of memory at 33.6M arms (session 33), where chunks of 2,097,152 ran 67.1M
+  # ran an H100 out of memory at 33.6M arms (session 33), where chunks of 2,097,152 ran 134M
+  # arms in 95% of the card (77.5 GB)
   export JAX_COMPILER_ENABLE_REMAT_PASS=${JAX_COMPILER_ENABLE_REMAT_PASS:-false}
   if nvidia-smi -L 2>/dev/null | grep -q H200; then gp=67108864,134217728,268435456
   else gp=33554432,67108864,134217728; fi
