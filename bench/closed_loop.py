@@ -3,7 +3,11 @@
 For AIC, MAIC-GP and MAIC-VAE (with in-loop images at its camera rate), through
 ``rollout.make_runner`` (``log=False``: metrics reduced on device). Baseline measured in
 the same run: C MuJoCo ``mj_step`` with the AIC written in numpy (Pezzato's laws) and the
-FCI emulation, one arm in a Python loop; the ratio is reported per row.
+FCI emulation, one arm in a Python loop, on the plant's own C model; the ratio is reported
+per row, and the AIC's best row is checked against the target of :data:`TARGET_RATIO`
+(``target`` in the result).
+
+    python -m bench --only closed_loop --controllers aic --batches 131072,1048576 --steps 100
 """
 
 from __future__ import annotations
@@ -19,28 +23,32 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from bench.common import kernels_per_run, save_partial
+from bench.common import call_times, kernels_per_run, save_partial
 from maic_jax import controllers as registry
 from maic_jax import experiments, panda, rollout
 from maic_jax import plant as plant_lib
 from maic_jax import scenarios as scen
 
-#: The two plants measured: ``table``, the arm's joint limits as constraints (the paper
-#: table's plant); ``sweep``, the sweeps' plant, where leaving a joint range fails an arm
-#: and holds it (``plant.make_plant(limit_constraint=False)``, ``stop_failed=True``).
-PLANTS = ("table", "sweep")
+#: The GPU target (one H100): plant + AIC through ``rollout.make_runner`` at this many times
+#: the arm-steps/s of the C MuJoCo + numpy loop of the same run.
+TARGET_RATIO = 1000.0
 
 
-def numpy_aic_baseline(n_steps: int, plant: str = "table") -> float:
+def numpy_aic_baseline(n_steps: int, repeats: int = 1) -> float:
     """Arm-steps/s of C MuJoCo + numpy AIC (var q 1, dq 1, mu 5, mu' 10, k_mu 11.67, k_a 200),
-    on the C model of ``plant`` (the same limit rows as the MJX plant it is compared with)."""
-    m = panda.mj_model() if plant == "table" else plant_lib.without_arm_limits(panda.mj_model())
+    on the plant's C model (the same constraint rows as the MJX plant it is compared with);
+    the fastest of ``repeats`` runs of ``n_steps`` ticks from home."""
+    m = plant_lib.make_plant().mj_model
+    runs = call_times(lambda: _numpy_aic_loop(m, n_steps), n=repeats, warm=0)
+    return n_steps / float(np.min(runs.seconds))
+
+
+def _numpy_aic_loop(m: mujoco.MjModel, n_steps: int) -> None:
     d = mujoco.MjData(m)
     d.qpos[:] = panda.HOME
     pq, pdq, pmu, pdmu, k_mu, k_a, dt = 1.0, 1.0, 0.2, 0.1, 11.67, 200.0, 1e-3
     mu, dmu, ddmu, u, tau = d.qpos.copy(), np.zeros(7), np.zeros(7), np.zeros(7), np.zeros(7)
     goal = panda.GOALS[0]
-    t = time.perf_counter()
     for _ in range(n_steps):
         q, dq = d.qpos.copy(), d.qvel.copy()
         e_q, e_dq, e_mu, e_dmu = q - mu, dq - dmu, dmu + mu - goal, ddmu + dmu
@@ -54,7 +62,6 @@ def numpy_aic_baseline(n_steps: int, plant: str = "table") -> float:
         tau = tau + np.clip(u - tau, -1.0, 1.0)
         d.ctrl[:] = tau
         mujoco.mj_step(m, d)
-    return n_steps / (time.perf_counter() - t)
 
 
 #: Pseudo-controllers, the floors under every closed-loop row of the same plant and batch:
@@ -67,7 +74,7 @@ PLANT_ONLY = (BARE, "plant-step", "plant-step+readings")
 #: A controller's name with one of these suffixes (``aic+model-arg``) runs the same rollout
 #: with the plant's model passed to the runner as an argument, or folded in as constants
 #: (``rollout.model_arg(plant, fold)``); without one, the library's default for the
-#: backend (folded on a CPU, attempt 19; passed on a GPU, attempt 21).
+#: backend (folded on a CPU, passed on a GPU: ``rollout.model_arg``).
 MODEL_SUFFIXES = {"+model-arg": False, "+model-folded": True}
 
 
@@ -79,18 +86,17 @@ def _split_model_suffix(name: str) -> tuple[str, bool | None]:
     return name, None
 
 
-def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str = BARE):
+def prepare_bare(batch: int, n_steps: int, kind: str = BARE):
     """The lowered scan of one of :data:`PLANT_ONLY` at ``batch`` arms, a function making its
     arguments, and its ticks."""
     sc = scen.get("vanilla")
-    plant = scen.build_plant(sc, limit_constraint=plant_kind == "table")
+    plant = scen.build_plant(sc)
     model = plant.model
     dtype = model.opt.timestep.dtype
-    stop_failed = plant_kind == "sweep"
     zero = jnp.zeros((panda.N_JOINTS,), dtype)
 
-    # the model closed over, as constants: as a CPU's rollouts run it; a GPU's pass it
-    # (attempt 21), so a GPU's split compares these with the ``+model-folded`` cases
+    # the model closed over, as constants: as a CPU's rollouts run it; a GPU's pass it, so
+    # a GPU's floors compare with the ``+model-folded`` cases
     def run(keys, dists):
         def one(key, dist):
             # distinct starts: arms that did not depend on the batched input would be
@@ -103,7 +109,7 @@ def prepare_bare(batch: int, n_steps: int, plant_kind: str = "table", kind: str 
 
             def tick(c, _):
                 s, read = c
-                s = plant_lib.step(plant, model, dist, s, zero, stop_failed)
+                s = plant_lib.step(plant, model, dist, s, zero)
                 if kind == "plant-step+readings":  # summed into the output: not dead code
                     read = read + plant_lib.observe(dist, s).q
                 return (s, read), None
@@ -130,29 +136,23 @@ class _Acc(NamedTuple):
     acc: dict
 
 
-def prepare(
-    name: str, batch: int, n_steps: int, plant_kind: str = "table", arm_chunk: int | None = None
-):
-    """The lowered batched rollout of ``name`` at ``batch`` arms on ``plant_kind`` (one of
-    :data:`PLANTS`), a function making its arguments, and its ticks; one of
-    :data:`PLANT_ONLY` for a plant alone. ``arm_chunk``: arms a chunk (``make_runner(
-    arm_chunk=...)``), ``None`` for one vmap over every arm; ignored for a plant alone."""
+def prepare(name: str, batch: int, n_steps: int, arm_chunk: int | None = None):
+    """The lowered batched rollout of ``name`` at ``batch`` arms, a function making its
+    arguments, and its ticks; one of :data:`PLANT_ONLY` for a plant alone. ``arm_chunk``:
+    arms a chunk (``make_runner(arm_chunk=...)``), ``None`` for one vmap over every arm;
+    ignored for a plant alone."""
     if name in PLANT_ONLY:
-        return prepare_bare(batch, n_steps, plant_kind, name)
+        return prepare_bare(batch, n_steps, name)
     base, fold = _split_model_suffix(name)
     ctrl = registry.get(base)
     sc = scen.get("vanilla")
-    sweep_plant = plant_kind == "sweep"
-    plant = scen.build_plant(sc, limit_constraint=not sweep_plant)
+    plant = scen.build_plant(sc)
     dtype = plant.model.opt.timestep.dtype
     camera = experiments._camera_for(ctrl, plant)
     tm = rollout.timing(sc, plant.dt, n_steps * plant.dt, block=ctrl.slow_every)
     params = ctrl.default_params()
     goals = rollout.make_goals(sc, ctrl.senses, dtype, camera)
-    runner = rollout.make_runner(
-        plant, ctrl, tm, camera=camera, log=False, stop_failed=sweep_plant,
-        arm_chunk=arm_chunk,
-    )  # fmt: skip
+    runner = rollout.make_runner(plant, ctrl, tm, camera=camera, log=False, arm_chunk=arm_chunk)
     model = rollout.model_arg(plant, fold)  # None: folded in as constants
     start = jnp.asarray(sc.start, dtype)
 
@@ -197,21 +197,18 @@ def measure(
     args,
     n_steps: int,
     compile_s: float,
-    plant: str = "table",
     arm_chunk: int | None = None,
+    repeats: int = 1,
 ) -> dict:
-    """First call (warm-up) then one timed call of a compiled rollout; the row carries
-    ``arm_chunk`` where it was compiled in chunks."""
-    t0 = time.perf_counter()
-    jax.block_until_ready(compiled(*args).acc)
-    first_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res = jax.block_until_ready(compiled(*args).acc)
-    dt = time.perf_counter() - t0
-    ok = bool(np.all(np.isfinite(np.asarray(res["goal"]["sq"]))))
-    return {"controller": name, "plant": plant, "batch": batch,
-            "arm_steps_per_s": batch * n_steps / dt, "n_steps": n_steps,
-            "compile_s": compile_s, "first_run_s": first_s, "finite": ok,
+    """First call (warm-up) then ``repeats`` timed calls of a compiled rollout, the fastest
+    giving ``arm_steps_per_s``; the row carries ``arm_chunk`` where it was compiled in
+    chunks."""
+    calls = call_times(lambda: compiled(*args).acc, n=repeats)
+    ok = bool(np.all(np.isfinite(np.asarray(calls.carry["goal"]["sq"]))))
+    return {"controller": name, "batch": batch,
+            "arm_steps_per_s": batch * n_steps / float(np.min(calls.seconds)),
+            "n_steps": n_steps, "compile_s": compile_s, "first_run_s": calls.first_s,
+            **({"timed_s": calls.seconds.tolist()} if repeats > 1 else {}), "finite": ok,
             **({"arm_chunk": arm_chunk} if arm_chunk else {}),
             **(hlo_kernels(compiled, n_steps) or {}),
             **(memory_footprint(compiled, batch) or {})}  # fmt: skip
@@ -231,9 +228,9 @@ def _compile_all(lowered: dict) -> dict:
     a GPU host: the XLA compiles (CPU work, tens of seconds each for an MJX rollout) are most
     of a time-boxed device call, and the host has many idle cores. Tracing stays in the main
     thread (``lower``), only ``compile`` is threaded. Nothing waits for all of them: each
-    case runs as soon as its own compile ends (:func:`_compiled_in_turn`), where session
-    9's H200 call waited for all six (one past the memory limit, slow in
-    rematerialization) and its time box ended with no row."""
+    case runs as soon as its own compile ends (:func:`_compiled_in_turn`), so one slow
+    compile (a program past the memory limit, slow in rematerialization) cannot end a time
+    box with no row."""
     from concurrent.futures import ThreadPoolExecutor
 
     workers = max(1, min(len(lowered), (os.cpu_count() or 2) // 2))
@@ -243,24 +240,29 @@ def _compile_all(lowered: dict) -> dict:
     return futs
 
 
-def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dict:
-    """``controllers`` / ``batches`` / ``plants`` default to ``$BENCH_CONTROLLERS`` /
-    ``$BENCH_BATCHES`` / ``$BENCH_PLANTS`` (comma lists, for time-boxed device calls) or AIC,
-    MAIC-GP, MAIC-VAE at the sizes below, on the table's plant; ``$BENCH_STEPS`` ticks per
-    rollout (default 1000); ``$BENCH_ARM_CHUNK`` arms a chunk (:func:`arm_chunk_asked`;
-    rows then carry ``arm_chunk``). Sizes asked for are all run (a size that runs out of
-    memory is reported in ``errors``, and larger ones of that case are not run, and say so
-    there); the default sizes cap MAIC-VAE's image batch. Each row's ratio is against the
-    baseline on the same plant's C model, measured in the same run."""
+def run(
+    quick: bool = False,
+    controllers=None,
+    batches=None,
+    steps: int | None = None,
+    arm_chunk: int | None = None,
+    repeats: int = 1,
+) -> dict:
+    """Rows per (controller, batch). Defaults: AIC, MAIC-GP and MAIC-VAE at the sizes below,
+    1,000 ticks (200 with ``quick``), one vmap over every arm, one timed call after the
+    first. ``arm_chunk``: the arms that many at a time inside one program (:func:`chunk_for`;
+    rows then carry ``arm_chunk``). ``repeats``: timed calls a row (the fastest counts), and
+    runs of the baseline (the fastest counts). Sizes asked for are all run (a size that
+    runs out of memory is reported in ``errors``, and larger ones of that case are not run,
+    and say so there); the default sizes cap MAIC-VAE's image batch. Each row's ratio is
+    against the baseline measured in the same run."""
     gpu = jax.default_backend() != "cpu"
-    plants = plants_asked(plants, "table")
-    controllers = controllers_asked(controllers, ("aic", "maic-gp", "maic-vae"))
-    batches = batches_asked(batches)
+    controllers = list(controllers or ("aic", "maic-gp", "maic-vae"))
     chosen = batches is not None  # sizes asked for are all run, up to the memory limit
     if batches is None:
         batches = [1, 8] if quick else ([1, 8192, 131072] if gpu else [1, 16, 128])
-    n_steps = ticks_asked(200 if quick else 1000)
-    bases = {p: numpy_aic_baseline(2000 if quick else 10000, p) for p in plants}
+    n_steps = steps or (200 if quick else 1000)
+    base = numpy_aic_baseline(2000 if quick else 10000, repeats)
     rows, errors = [], {}
     present = (*registry.names(), *PLANT_ONLY)
     cases = []
@@ -268,42 +270,43 @@ def run(quick: bool = False, controllers=None, batches=None, plants=None) -> dic
         if _split_model_suffix(name)[0] not in present:
             continue
         extra = [1024] if gpu and name == "maic-vae" and not chosen else []
-        for b in batches + extra:
+        for b in list(batches) + extra:
             # images cost far more than the plant: the default sizes cap the image batch
             if name == "maic-vae" and not chosen and b > (1024 if gpu else 16):
                 continue
-            cases += [(name, b, p) for p in plants]
-    lowered, make_args, steps, chunks = {}, {}, {}, {}
+            cases.append((name, b))
+    lowered, make_args, ticks, chunks = {}, {}, {}, {}
     for case in cases:
         try:
-            name, b, p = case
-            chunks[case] = arm_chunk_asked(b, name)
-            lowered[case], make_args[case], steps[case] = prepare(name, b, n_steps, p, chunks[case])
+            name, b = case
+            chunks[case] = chunk_for(b, name, arm_chunk)
+            lowered[case], make_args[case], ticks[case] = prepare(name, b, n_steps, chunks[case])
         except Exception as e:  # a missing model
             errors[case_name(case)] = error_text(e)
     order = {case: i for i, case in enumerate(cases)}  # rows in the cases' order, as asked
-    failed = {}  # (name, plant) -> the smallest batch that failed
+    failed = {}  # name -> the smallest batch that failed
     for case, (comp, c_s) in _compiled_in_turn(lowered, gpu):
-        name, b, p = case
+        name, b = case
         try:
-            if b > failed.get((name, p), b):  # out of memory at a smaller size: so would this
-                errors[case_name(case)] = f"not run: {name} failed at {failed[(name, p)]} arms"
+            if b > failed.get(name, b):  # out of memory at a smaller size: so would this
+                errors[case_name(case)] = f"not run: {name} failed at {failed[name]} arms"
                 continue
             if isinstance(comp, Exception):
                 raise comp
-            r = measure(name, b, comp, make_args.pop(case)(), steps[case], c_s, p, chunks[case])
+            args = make_args.pop(case)()
+            r = measure(name, b, comp, args, ticks[case], c_s, chunks[case], repeats)
             r["compile_parallel"] = gpu
-            r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / bases[p]
+            r["ratio_vs_c_mujoco_numpy_aic"] = r["arm_steps_per_s"] / base
             rows.append(r)
-            rows.sort(key=lambda row: order[(row["controller"], row["batch"], row["plant"])])
+            rows.sort(key=lambda row: order[(row["controller"], row["batch"])])
         except Exception as e:  # out of memory at the top batch sizes
             errors[case_name(case)] = error_text(e)
-            failed[(name, p)] = min(b, failed.get((name, p), b))
+            failed[name] = min(b, failed.get(name, b))
         finally:
             # after every case, a row or an error alike: a time box may end before the next
             # one finishes, and an out-of-memory error is the figure a memory-limit call is after
-            save_partial("closed_loop", _result(rows, bases, errors, n_steps))
-    return _result(rows, bases, errors, n_steps)
+            save_partial("closed_loop", _result(rows, base, errors, n_steps))
+    return _result(rows, base, errors, n_steps)
 
 
 def _compiled_in_turn(lowered: dict, gpu: bool):
@@ -325,54 +328,13 @@ def _compiled_in_turn(lowered: dict, gpu: bool):
         yield case_of[f], f.result()
 
 
-def controllers_asked(controllers, default) -> list[str]:
-    """``controllers``, else ``$BENCH_CONTROLLERS`` (a comma list) where set and not empty,
-    else ``default``."""
-    if controllers is not None:
-        return list(controllers)
-    given = os.environ.get("BENCH_CONTROLLERS")
-    return given.split(",") if given else list(default)
-
-
-def batches_asked(batches) -> list[int] | None:
-    """``batches``, else ``$BENCH_BATCHES`` (a comma list) where set and not empty, else
-    ``None``: the caller's defaults."""
-    if batches is not None:
-        return list(batches)
-    given = os.environ.get("BENCH_BATCHES")
-    return [int(b) for b in given.split(",")] if given else None
-
-
-def plants_asked(plants, default: str) -> list[str]:
-    """``plants``, else ``$BENCH_PLANTS`` (a comma list), else ``default``; each checked
-    against :data:`PLANTS`."""
-    if plants is None:
-        plants = os.environ.get("BENCH_PLANTS", default).split(",")
-    bad = [p for p in plants if p not in PLANTS]
-    if bad:
-        raise ValueError(f"unknown plant(s) {bad}; choose from {PLANTS}")
-    return plants
-
-
-def ticks_asked(default: int) -> int:
-    """Ticks per rollout: ``$BENCH_STEPS``, else ``default``; a positive number."""
-    n_steps = int(os.environ.get("BENCH_STEPS", default))
-    if n_steps < 1:
-        raise ValueError(f"BENCH_STEPS must be a positive number of ticks, got {n_steps}")
-    return n_steps
-
-
-def arm_chunk_asked(batch: int, name: str) -> int | None:
+def chunk_for(batch: int, name: str, arm_chunk: int | None) -> int | None:
     """Arms a chunk of ``name``'s rollout of ``batch`` arms runs (``make_runner(arm_chunk=
-    ...)``): ``$BENCH_ARM_CHUNK`` where it is set and smaller than ``batch``, else ``None``
-    (one vmap over every arm, the default; always for :data:`PLANT_ONLY`, not chunked)."""
-    given = os.environ.get("BENCH_ARM_CHUNK")
-    if not given or name in PLANT_ONLY:
+    ...)``): ``arm_chunk`` where it is smaller than ``batch``, else ``None`` (one vmap over
+    every arm; always for :data:`PLANT_ONLY`, not chunked)."""
+    if arm_chunk is None or name in PLANT_ONLY or arm_chunk >= batch:
         return None
-    chunk = int(given)
-    if chunk < 1:
-        raise ValueError(f"BENCH_ARM_CHUNK must be a positive number of arms, got {chunk}")
-    return chunk if chunk < batch else None
+    return arm_chunk
 
 
 def error_text(e: BaseException) -> str:
@@ -381,14 +343,21 @@ def error_text(e: BaseException) -> str:
 
 
 def case_name(case: tuple) -> str:
-    """A case's key in results: `name@batch`, plus `@plant` unless the plant is the table's."""
-    name, b, p = case
-    return f"{name}@{b}" + ("" if p == "table" else f"@{p}")
+    """A case's key in results: ``name@batch``."""
+    name, b = case
+    return f"{name}@{b}"
 
 
-def _result(rows: list, bases: dict, errors: dict, n_steps: int) -> dict:
-    out = {"throughput": rows, "errors": errors, "n_steps": n_steps}
-    if "table" in bases:  # the key earlier results used
-        out["baseline_c_mujoco_numpy_aic_steps_per_s"] = bases["table"]
-    out["baseline_c_mujoco_numpy_aic_steps_per_s_by_plant"] = bases
+def _result(rows: list, base: float, errors: dict, n_steps: int) -> dict:
+    out = {"throughput": rows, "errors": errors, "n_steps": n_steps,
+           "baseline_c_mujoco_numpy_aic_steps_per_s": base}  # fmt: skip
+    aic = [r for r in rows if r["controller"] == "aic"]
+    if aic:
+        best = max(aic, key=lambda r: r["arm_steps_per_s"])
+        out["target"] = {
+            "controller": "aic", "ratio_vs_c_mujoco_numpy_aic": TARGET_RATIO,
+            "best_batch": best["batch"], "best_arm_steps_per_s": best["arm_steps_per_s"],
+            "best_ratio": best["ratio_vs_c_mujoco_numpy_aic"],
+            "met": best["ratio_vs_c_mujoco_numpy_aic"] >= TARGET_RATIO,
+        }  # fmt: skip
     return out

@@ -8,6 +8,7 @@ import platform
 import re
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -35,20 +36,56 @@ def run_meta(command: str) -> dict:
     }
 
 
-def time_calls(fn, carry, n: int, warm: int) -> dict:
-    """Latency of ``carry = fn(carry)`` (state fed back, as in a loop): ``warm`` untimed calls,
-    then ``n`` calls each waited for and timed with ``time.perf_counter``; us.
+class Calls(NamedTuple):
+    """What :func:`call_times` measured."""
+
+    first_s: float | None  # the first untimed call (compilation included where it compiles)
+    seconds: np.ndarray  # each timed call
+    cpu_s: float  # process CPU time (all threads) of the timed loop, ``then`` included
+    carry: Any  # the last call's result
+
+
+_FIXED = object()
+
+
+def call_times(fn, carry=_FIXED, n: int = 1, warm: int = 1, then=None) -> Calls:
+    """Time calls of ``fn``: ``warm`` untimed calls, then ``n`` calls each waited for and
+    timed with ``time.perf_counter``.
+
+    With ``carry``, each call is ``carry = fn(carry)`` (state fed back, as in a loop), and
+    ``then(carry) -> carry``, where given, runs after each timed call, untimed (what a loop
+    does between two calls, e.g. move the arm). Without, each call is ``fn()`` and the last
+    result is dropped before the next call, so a call at the memory limit never has two
+    results alive.
 
     A single array is waited for through its own ``block_until_ready()``, a pytree through
     ``jax.block_until_ready``, which flattens it first: 6-8 us a call on the 2-core CPU
     (``dispatch_floor_pytree_wait`` against ``dispatch_floor`` in bench/step_latency.py). The
     choice is made once, from the warm calls' result: an ``isinstance(c, jax.Array)`` check
-    inside the timed loop cost another 2.5 us a call (session 9), a sixth of the floor."""
-    for _ in range(max(warm, 1)):
-        carry = jax.block_until_ready(fn(carry))
-    ts = np.empty(n)
-    clock = time.perf_counter
-    if isinstance(carry, jax.Array):
+    inside the timed loop cost another 2.5 us a call, a sixth of the floor."""
+    clock, wait = time.perf_counter, jax.block_until_ready
+    fixed = carry is _FIXED
+    first, ts = None, np.empty(n)
+    for _ in range(warm):
+        if fixed:
+            carry = None
+        t0 = clock()
+        carry = wait(fn() if fixed else fn(carry))
+        first = clock() - t0 if first is None else first
+    c0 = time.process_time()
+    if fixed:
+        for i in range(n):
+            carry = None
+            t0 = clock()
+            carry = wait(fn())
+            ts[i] = clock() - t0
+    elif then is not None:
+        for i in range(n):
+            t0 = clock()
+            carry = wait(fn(carry))
+            ts[i] = clock() - t0
+            carry = then(carry)
+    elif warm and isinstance(carry, jax.Array):
         for i in range(n):
             t0 = clock()
             carry = fn(carry).block_until_ready()
@@ -56,26 +93,48 @@ def time_calls(fn, carry, n: int, warm: int) -> dict:
     else:
         for i in range(n):
             t0 = clock()
-            carry = jax.block_until_ready(fn(carry))
+            carry = wait(fn(carry))
             ts[i] = clock() - t0
-    us = ts * 1e6
+    return Calls(first, ts, time.process_time() - c0, None if carry is _FIXED else carry)
+
+
+def latency_stats(seconds, unit: str = "us", pct: int = 99) -> dict:
+    """Median, ``pct``-th percentile and min of call times in ``unit`` (``us`` or ``ms``),
+    and their count."""
+    v = np.asarray(seconds) * {"us": 1e6, "ms": 1e3}[unit]
     return {
-        "median_us": float(np.median(us)),
-        "p99_us": float(np.percentile(us, 99)),
-        "min_us": float(np.min(us)),
-        "n_calls": n,
+        f"median_{unit}": float(np.median(v)),
+        f"p{pct}_{unit}": float(np.percentile(v, pct)),
+        f"min_{unit}": float(np.min(v)),
+        "n_calls": int(v.size),
     }
 
 
+def time_calls(fn, carry, n: int, warm: int) -> dict:
+    """Latency of ``carry = fn(carry)`` in us (:func:`call_times`, :func:`latency_stats`)."""
+    return latency_stats(call_times(fn, carry, n, max(warm, 1)).seconds)
+
+
+#: Appended to every result's name (``python -m bench --tag T``: ``<name>_T-<platform>.json``),
+#: so runs of one benchmark with other options land beside each other.
+TAG = ""
+
+
+def result_name(name: str) -> str:
+    """The name of benchmark ``name``'s result file, before ``-<platform>.json``."""
+    return f"{name}_{TAG}" if TAG else name
+
+
 def save_partial(name: str, res: dict) -> None:
-    """Write ``res`` to ``$BENCH_PARTIAL_DIR/<name>_partial-<platform>.json`` when that is set.
+    """Write ``res`` to ``$BENCH_PARTIAL_DIR/<result name>_partial-<platform>.json`` when that
+    is set.
 
     A module calls this after each finished row, so a run killed at its time box (the
     device calls have one) still leaves every figure it had measured."""
     d = os.environ.get("BENCH_PARTIAL_DIR")
     if d:
         meta = run_meta(f"python -m bench --only {name} (partial: rows finished so far)")
-        path = Path(d) / f"{name}_partial-{meta['platform']}.json"
+        path = Path(d) / f"{result_name(name)}_partial-{meta['platform']}.json"
         path.write_text(json.dumps({**meta, **res}, indent=2, default=float))
 
 

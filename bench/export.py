@@ -2,7 +2,8 @@
 
 Single arm (batch 1), warm, one tick per call with the state carried from the previous
 call, inputs already on the device, output waited for (``block_until_ready``). Three ways
-of calling the same step, interleaved call by call so that machine load hits them alike:
+of calling the same step, interleaved in blocks of :data:`BLOCK` calls so that machine load
+hits them alike:
 
 - ``library``: ``jax.jit(jax.vmap(ctrl.step, in_axes=(None, 0, 0, 0)))(params, ...)``;
 - ``exported_raw``: the deserialised artifact's ``jax.jit(exported.call)`` (flat arrays);
@@ -16,10 +17,13 @@ from __future__ import annotations
 
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import maic_jax  # noqa: F401  (XLA flags before jax initialises)
+
+#: Calls of one way in a row before the next way's (a block's own loop is the tight one of
+#: ``bench.common.call_times``; blocks of a few ms keep the machine's load alike for all).
+BLOCK = 50
 
 
 def _loader():
@@ -28,18 +32,12 @@ def _loader():
     return export.loader_module()
 
 
-def _stats(ts) -> dict:
-    import numpy as np
-
-    a = np.asarray(ts) * 1e6
-    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99))}
-
-
 def bench_one(name: str, n_calls: int, workdir: Path) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
 
+    from bench.common import call_times, latency_stats
     from maic_jax import controllers, export
     from maic_jax.types import Goal, Obs
 
@@ -84,15 +82,12 @@ def bench_one(name: str, n_calls: int, workdir: Path) -> dict:
 
     calls = {"library": call_lib, "exported_raw": call_raw, "exported_loader": call_loader}
     for f in calls.values():  # compile and warm
-        for _ in range(20):
-            f()
-    times: dict[str, list[float]] = {k: [] for k in calls}
-    for _ in range(n_calls):
+        call_times(f, n=0, warm=20)
+    times: dict[str, list] = {k: [] for k in calls}
+    for start in range(0, n_calls, BLOCK):
         for k, f in calls.items():
-            t = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t)
-    res = {k: _stats(v) for k, v in times.items()}
+            times[k].extend(call_times(f, n=min(BLOCK, n_calls - start), warm=0).seconds)
+    res = {k: latency_stats(v) for k, v in times.items()}
     res["raw_over_library_median"] = res["exported_raw"]["median_us"] / res["library"]["median_us"]
     res["artifact_kB"] = art.metadata["functions"]["step"]["bytes"] / 1e3
     return res

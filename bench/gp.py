@@ -26,7 +26,6 @@ import platform
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import maic_jax  # noqa: F401  (XLA CPU flag before jax initialises)
@@ -44,7 +43,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as `python bench/gp.py` too
-from bench.common import time_calls  # noqa: E402
+from bench.common import call_times, time_calls  # noqa: E402
 from maic_jax import ik, kinematics, panda  # noqa: E402
 from maic_jax.controllers import aic, maic_gp  # noqa: E402
 from maic_jax.senses import gp as gp_lib  # noqa: E402
@@ -119,20 +118,20 @@ def run(quick: bool = False) -> dict:
             ds = ik.load_dataset(DATA)
             out["data"] = {"file": str(DATA), "made_here": False}
         else:
-            t0 = time.perf_counter()
-            ds = ik.make_dataset(11 if quick else 21)
-            out["data"] = {"made_here": True, "ik_time_s": time.perf_counter() - t0}
+            made = call_times(lambda: ik.make_dataset(11 if quick else 21), warm=0)
+            ds = made.carry
+            out["data"] = {"made_here": True, "ik_time_s": float(made.seconds[0])}
         out["data"].update({k: ds.meta[k] for k in ("grid_n", "n_points", "success_rate")})
         q_tr, ee_tr = ds.q[ds.train], ds.ee[ds.train]
         q_te, ee_te = ds.q[ds.test], ds.ee[ds.test]
         paths = goal_paths()
         ee_paths = np.asarray(jax.vmap(kinematics.flange_position)(jnp.asarray(paths)))
         cfg = gp_lib.FitConfig(steps=60 if quick else gp_lib.FitConfig().steps)
-        t0 = time.perf_counter()
         y = (ee_tr - ee_tr.mean(0)) / ee_tr.std(0)
-        hyper, losses = gp_lib.fit_hyper(q_tr, y, cfg)
+        fit = call_times(lambda: gp_lib.fit_hyper(q_tr, y, cfg), warm=0)
+        hyper, losses = fit.carry
         out["hyper_fit"] = {
-            "time_s": time.perf_counter() - t0,
+            "time_s": float(fit.seconds[0]),
             "n_subset": min(cfg.n_hyper, len(q_tr)),
             "steps": cfg.steps,
             "nlml_first": losses[0],
@@ -152,10 +151,9 @@ def run(quick: bool = False) -> dict:
         tmp = tempfile.mkdtemp()
         gp_files = []
         for method, m in sizes:
-            t0 = time.perf_counter()
-            gp, _ = gp_lib.fit(q_tr, ee_tr, cfg._replace(method=method, n_basis=m), hyper=hyper)
-            jax.block_until_ready(gp)
-            fit_s = time.perf_counter() - t0
+            c = cfg._replace(method=method, n_basis=m)
+            fit = call_times(lambda c=c: gp_lib.fit(q_tr, ee_tr, c, hyper=hyper)[0], warm=0)
+            gp, fit_s = fit.carry, float(fit.seconds[0])
             test = gp_lib.errors(gp, q_te, ee_te)
             on_paths = gp_lib.errors(gp, paths, ee_paths)
             params = maic_gp.make_params(gp=gp)

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import platform
-import time
 
 import maic_jax  # noqa: F401  (XLA CPU flag before jax initialises)
 from maic_jax import precision
@@ -39,19 +38,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from bench.common import call_times, latency_stats  # noqa: E402
 from maic_jax import dynamics, panda, small_linalg  # noqa: E402
 from maic_jax.controllers import mpc  # noqa: E402
 from maic_jax.types import Goal, Obs  # noqa: E402
-
-
-def _stats(ts: np.ndarray) -> dict:
-    ms = ts * 1e3
-    return {
-        "median_ms": float(np.median(ms)),
-        "p90_ms": float(np.percentile(ms, 90)),
-        "min_ms": float(np.min(ms)),
-        "n_calls": int(ms.size),
-    }
 
 
 @contextlib.contextmanager
@@ -75,25 +65,26 @@ def _single(params, n: int, dtype) -> dict:
     q = jnp.asarray(panda.HOME, dtype)
     x = jnp.concatenate([q, jnp.zeros_like(q)])
     goal = Goal(q=jnp.asarray(panda.GOALS[0], dtype))
-    state = mpc.init(params, Obs(q=q, dq=jnp.zeros_like(q)))
-    t0 = time.perf_counter()
-    jax.block_until_ready(plan(params, state, Obs(q=x[:7], dq=x[7:]), goal))
-    compile_s = time.perf_counter() - t0
-    ts = np.empty(n + 1)
-    cpu = 0.0
-    for i in range(n + 1):
-        obs = Obs(q=x[:7], dq=x[7:])
-        t0, c0 = time.perf_counter(), time.process_time()
-        state = jax.block_until_ready(plan(params, state, obs, goal))
-        ts[i] = time.perf_counter() - t0
-        cpu += (time.process_time() - c0) if i else 0.0
-        x = move(x, state.tau)
+
+    # carry (state, x, obs): a plan, then (untimed) the nominal model moves the arm under it
+    def step(c):
+        return plan(params, c[0], c[2], goal), c[1], c[2]
+
+    def then(c):
+        x = move(c[1], c[0].tau)
+        return c[0], x, Obs(q=x[:7], dq=x[7:])
+
+    c0 = (mpc.init(params, Obs(q=q, dq=jnp.zeros_like(q))), x, Obs(q=x[:7], dq=x[7:]))
+    compile_s = call_times(step, c0, n=0).first_s  # its result dropped: the cold plan below
+    cold = call_times(step, c0, n=1, warm=0, then=then)
+    warm = call_times(step, cold.carry, n=n, warm=0, then=then)
+    state, x, _ = warm.carry
     err = float(jnp.max(jnp.abs(x[:7] - goal.q)))
     return {
         "compile_s": compile_s,
-        "cold_ms": float(ts[0] * 1e3),
-        **_stats(ts[1:]),
-        "cpu_ms_per_plan": cpu / n * 1e3,
+        "cold_ms": float(cold.seconds[0] * 1e3),
+        **latency_stats(warm.seconds, "ms", 90),
+        "cpu_ms_per_plan": warm.cpu_s / n * 1e3,
         "n_fail": int(state.n_fail),
         "model_goal_error_rad_after": err,
     }
@@ -107,23 +98,14 @@ def _batched(params, sizes, n: int, dtype) -> dict:
         obs = Obs(q=q, dq=jnp.zeros_like(q))
         goals = Goal(q=jnp.asarray(panda.GOALS[np.arange(b) % 4], dtype))
         state = jax.vmap(lambda o: mpc.init(params, o))(obs)
-        t0 = time.perf_counter()
-        state = jax.block_until_ready(fn(params, state, obs, goals))
-        compile_s = time.perf_counter() - t0
-        ts = np.empty(n)
-        c0 = time.process_time()
-        for i in range(n):
-            t0 = time.perf_counter()
-            state = jax.block_until_ready(fn(params, state, obs, goals))
-            ts[i] = time.perf_counter() - t0
-        cpu_ms = (time.process_time() - c0) / n * 1e3
-        s = _stats(ts)
+        calls = call_times(lambda s, obs=obs, goals=goals: fn(params, s, obs, goals), state, n)
+        s = latency_stats(calls.seconds, "ms", 90)
         out[str(b)] = {
             **s,
-            "compile_s": compile_s,
+            "compile_s": calls.first_s,
             "plans_per_s": b / (s["median_ms"] * 1e-3),
             "ms_per_plan_per_arm": s["median_ms"] / b,
-            "cpu_ms_per_call": cpu_ms,
+            "cpu_ms_per_call": calls.cpu_s / n * 1e3,
         }
     return out
 
@@ -139,13 +121,7 @@ def _fd_baseline(n: int, dtype) -> dict:
         ("chain_forward_dynamics_us", dynamics.chain_forward_dynamics),
     ):
         f = jax.jit(fn)
-        jax.block_until_ready(f(q, dq, tau))
-        ts = np.empty(n)
-        for i in range(n):
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(q, dq, tau))
-            ts[i] = time.perf_counter() - t0
-        out[name] = float(np.median(ts) * 1e6)
+        out[name] = float(np.median(call_times(lambda f=f: f(q, dq, tau), n=n).seconds) * 1e6)
     return out
 
 

@@ -3,6 +3,8 @@
 Baseline in the same run: C MuJoCo (``mj_step``) with the same model and the same PD law and
 FCI emulation (clip, rate limit) in numpy, one arm in a Python loop: what a user would
 otherwise run. Also float32 against float64 MJX on this backend (the precision policy).
+
+    python -m bench --only plant [--batches 1,8192,131072] [--steps 1000]
 """
 
 from __future__ import annotations
@@ -11,7 +13,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -19,6 +20,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from bench.common import call_times
 from maic_jax import panda
 from maic_jax import plant as P
 
@@ -52,19 +54,20 @@ def mjx_throughput(batch: int, n_steps: int, dtype) -> float:
 
     f = jax.jit(jax.vmap(one))
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    jax.block_until_ready(f(keys))
-    t = time.perf_counter()
-    jax.block_until_ready(f(keys))
-    return batch * n_steps / (time.perf_counter() - t)
+    return batch * n_steps / float(call_times(lambda: f(keys)).seconds[0])
 
 
 def c_mujoco_baseline(n_steps: int) -> float:
-    m = panda.mj_model()
+    """Steps/s of the C loop on the plant's own C model (the same constraint rows)."""
+    m = P.make_plant().mj_model
+    return n_steps / float(call_times(lambda: _c_loop(m, n_steps), warm=0).seconds[0])
+
+
+def _c_loop(m: mujoco.MjModel, n_steps: int) -> None:
     d = mujoco.MjData(m)
     d.qpos[:] = panda.HOME
     tau = np.zeros(7)
     fi1, fi2, fi3 = panda.FRICTION_FI
-    t = time.perf_counter()
     for _ in range(n_steps):
         cmd = np.clip(K * (panda.GOALS[0] - d.qpos) - D * d.qvel, -panda.TAU_MAX, panda.TAU_MAX)
         tau = tau + np.clip(cmd - tau, -1.0, 1.0)
@@ -74,7 +77,6 @@ def c_mujoco_baseline(n_steps: int) -> float:
         )
         d.ctrl[:] = tau
         mujoco.mj_step(m, d)
-    return n_steps / (time.perf_counter() - t)
 
 
 def mjx_rows(batches, n_steps) -> list[dict]:
@@ -90,10 +92,12 @@ def mjx_rows(batches, n_steps) -> list[dict]:
     return rows
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, batches=None, steps: int | None = None) -> dict:
     gpu = jax.default_backend() != "cpu"
-    n_steps = 200 if quick else 1000
-    if quick:
+    n_steps = steps or (200 if quick else 1000)
+    if batches is not None:
+        batches = list(batches)
+    elif quick:
         batches = [1, 16]
     elif gpu:
         batches = [1, 8192, 131072, 524288]

@@ -46,7 +46,6 @@ a real loop uses; ``target_row`` names it).
 
 from __future__ import annotations
 
-import importlib
 import json
 import platform
 import subprocess
@@ -166,15 +165,14 @@ def measure(name: str, n: int, warm: int) -> dict:
         out["dispatch_same_pytrees"] = time_calls(
             lambda s: trivial(params, s[0], obs, goal), (state0, None), n, warm
         )
-        mod = importlib.import_module(controllers.REGISTRY[name][0])
-        if hasattr(mod, "slow_step"):
-            slow = jax.jit(mod.slow_step)
-            out["slow_every"] = int(getattr(mod, "SLOW_EVERY", 1))
+        if ctrl.slow_step is not None:
+            slow = jax.jit(ctrl.slow_step)
+            out["slow_every"] = ctrl.slow_every
             out["slow_step"] = time_calls(
                 lambda s: slow(params, s, obs, goal), state0, max(n // 10, 20), warm
             )
             # and with params baked in, as for step_fixed_params
-            slow_fixed = jax.jit(lambda s, o, g: mod.slow_step(params, s, o, g))
+            slow_fixed = jax.jit(lambda s, o, g: ctrl.slow_step(params, s, o, g))
             out["slow_step_fixed_params"] = time_calls(
                 lambda s: slow_fixed(s, obs, goal), state0, max(n // 10, 20), warm
             )

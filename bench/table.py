@@ -9,8 +9,7 @@ each controller's own tracing + compile + run time, so these add up to more than
 
 from __future__ import annotations
 
-import time
-
+from bench.common import call_times
 from maic_jax import cli, experiments
 from maic_jax import controllers as registry
 from maic_jax import scenarios as scen
@@ -19,9 +18,10 @@ from maic_jax import scenarios as scen
 def run(quick: bool = False) -> dict:
     present = registry.names()
     ctrls = [c for c in cli.TABLE_CONTROLLERS if c in present]
-    t0 = time.perf_counter()
-    table = experiments.run_table(ctrls, list(scen.SCENARIOS), quick=quick)
-    wall = time.perf_counter() - t0
+    calls = call_times(
+        lambda: experiments.run_table(ctrls, list(scen.SCENARIOS), quick=quick), warm=0
+    )
+    table, wall = calls.carry, float(calls.seconds[0])
     return {
         "controllers": ",".join(ctrls),
         "protocol_s": 20.0 if quick else 80.0,

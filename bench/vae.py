@@ -24,7 +24,6 @@ Baseline in the same run: the ablated controller (no image sense) in the same ro
 from __future__ import annotations
 
 import os
-import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -36,7 +35,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-from bench.common import run_meta  # noqa: E402
+from bench.common import call_times, run_meta, save_partial  # noqa: E402
 from maic_jax import panda, precision, rollout  # noqa: E402
 from maic_jax import plant as plant_lib  # noqa: E402
 from maic_jax import scenarios as scen  # noqa: E402
@@ -48,13 +47,7 @@ from maic_jax.types import Goal, Obs  # noqa: E402
 
 
 def _median_us(f, *args, n: int = 50) -> float:
-    jax.block_until_ready(f(*args))
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts) * 1e6)
+    return float(np.median(call_times(lambda: f(*args), n=n).seconds) * 1e6)
 
 
 def _mjx_ray_camera(mj_model, size: int):
@@ -133,7 +126,7 @@ def run(
         return mv.step(p, mv.slow_step(p, s, o, g), o, g)
 
     out["tick_with_vision_us"] = _median_us(jax.jit(full_tick), params, state, obs, goal, n=n)
-    _partial(out)
+    save_partial("vae", out)
 
     if not rollouts:
         return out
@@ -153,32 +146,16 @@ def run(
             dists = jax.vmap(lambda k: scen.sample_disturbance(sc, plant, k, dtype))(keys[:b])
             q0 = jnp.asarray(sc.start, dtype)
             args = (p, dists, keys[b:], plant.model, goals, q0)
-            t = time.perf_counter()
-            jax.block_until_ready(runner(*args).acc)
-            compile_s = time.perf_counter() - t
-            t = time.perf_counter()
-            res = runner(*args)
-            jax.block_until_ready(res.acc)
-            wall = time.perf_counter() - t
+            call = call_times(lambda f=runner, a=args: f(*a))
             thr[name][str(b)] = {
-                "arm_steps_per_s": b * tm.n_steps / wall,
-                "first_call_s": compile_s,
-                "diverged": int(np.sum(np.asarray(res.flags["diverged"]))),
+                "arm_steps_per_s": b * tm.n_steps / float(call.seconds[0]),
+                "first_call_s": call.first_s,
+                "diverged": int(np.sum(np.asarray(call.carry.flags["diverged"]))),
             }
-            _partial(out | {"rollout": thr})
+            save_partial("vae", out | {"rollout": thr})
     out["rollout"] = thr
     out["rollout_duration_s"] = dur
     return out
-
-
-def _partial(out: dict) -> None:
-    """Write what is measured so far to $BENCH_VAE_PARTIAL (survives a timeout)."""
-    path = os.environ.get("BENCH_VAE_PARTIAL")
-    if path:
-        import json
-
-        with open(path, "w") as f:
-            json.dump(out, f, indent=1)
 
 
 if __name__ == "__main__":

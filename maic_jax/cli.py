@@ -3,6 +3,7 @@
     maic run   --controller NAME --scenario NAME [--arms N] [--duration S] [--seed K]
                [--goal Q1,...,Q7] [--params FILE] [--quick] [--out DIR]
     maic table [--controllers A,B] [--scenarios X,Y] [--arms N] [--seed K] [--quick] [--out DIR]
+    maic compare BEFORE/metrics.json AFTER/metrics.json [--rtol R]
     maic export ...   (see ``maic export --help``)
 
 Each of ``run`` and ``table`` writes ``metrics.json``, ``metrics.csv``, ``table.md`` and PNG
@@ -90,13 +91,10 @@ def _setup_jax() -> None:
 def _controllers(names: list[str]) -> list[str]:
     from maic_jax import controllers
 
-    known = controllers.names(available_only=False)
-    present = controllers.names()
+    known = controllers.names()
     for n in names:
         if n not in known:
-            raise CliError(f"unknown controller {n!r}; choose from {', '.join(present)}")
-        if n not in present:
-            raise CliError(f"controller {n!r} is not available in this installation")
+            raise CliError(f"unknown controller {n!r}; choose from {', '.join(known)}")
     return names
 
 
@@ -258,6 +256,18 @@ def _run_and_write(args, controllers, scenarios, out, goal) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    """Print the cell-by-cell comparison of two ``metrics.json`` files as markdown."""
+    from maic_jax import metrics
+
+    tables = [metrics.load_results(path) for path in (args.before, args.after)]
+    rows = metrics.compare_results(*tables, rtol=args.rtol)
+    if not rows:
+        raise CliError("the two tables have no controller x scenario cell in common")
+    print(metrics.comparison_markdown(rows, args.rtol), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="maic", description="Active-inference torque control of a simulated Panda.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -289,6 +299,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common(t, "runs/table")
     t.set_defaults(func=cmd_table)
+
+    c = sub.add_parser("compare", help="compare two tables' metrics cell by cell")
+    c.add_argument("before", help="the reference metrics.json")
+    c.add_argument("after", help="the metrics.json to compare with it")
+    c.add_argument("--rtol", type=float, default=1e-12, help="relative tolerance (1e-12)")
+    c.set_defaults(func=cmd_compare)
 
     for mod in COMMAND_MODULES:
         if importlib.util.find_spec(mod) is not None:

@@ -22,7 +22,7 @@ many arms; the functions are ``vmap`` of the library's per-arm functions::
 
     init(     [P...],        O...)       -> S...            S = state leaves (b, ...)
     step(     [P...], S...,  O..., G...) -> (S..., tau)     tau (b, 7) Nm
-    slow_step([P...], S...,  O..., G...) -> S...            (controllers with SLOW_EVERY)
+    slow_step([P...], S...,  O..., G...) -> S...            (controllers with slow_every > 0)
 
 ``O`` are the readings ``q, dq`` (b, 7) [, ``ee`` (b, 3)] [, ``image`` (b, H, W)] in the
 controller's senses, ``G`` the goal ``q`` (b, 7) [, ``ee``] [, ``image``] and ``P`` the

@@ -128,6 +128,10 @@ class Prior(NamedTuple):
     rate: ArrayLike = 1.0
 
 
+#: A generative model as free-energy terms: ``(modalities, priors)``.
+Terms = tuple[tuple[Modality, ...], tuple[Prior, ...]]
+
+
 def gaussian_energy(eps: Array, var: ArrayLike, weight: ArrayLike = 1.0) -> Float[Array, ""]:
     """sum_j w_j [1/2 eps_j^2 / Sigma_jj + 1/2 log Sigma_jj] (diagonal Sigma, w broadcast).
 

@@ -22,6 +22,7 @@ import csv
 import io
 import json
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -176,3 +177,94 @@ def to_json(obj) -> str:
         return x
 
     return json.dumps(clean(obj), indent=2)
+
+
+def load_results(path: str | Path) -> dict[str, dict[str, dict[str, object]]]:
+    """The ``results`` table of a ``metrics.json`` written by ``maic run`` or ``maic table``.
+
+    Raises:
+        ValueError: the file is missing, not JSON, or holds no results table.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no file {path}")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read {path} as JSON: {e}") from e
+    results = doc.get("results") if isinstance(doc, dict) else None
+    if not isinstance(results, dict):
+        raise ValueError(f"{path} has no 'results' table (a maic run/table metrics.json)")
+    return results
+
+
+def compare_results(
+    before: Mapping[str, Mapping[str, Mapping[str, object]]],
+    after: Mapping[str, Mapping[str, Mapping[str, object]]],
+    rtol: float = 1e-12,
+) -> list[dict[str, object]]:
+    """Cell-by-cell comparison of two tables' aggregate metrics (``metrics.json``'s
+    ``results``: controller -> scenario -> metric -> value).
+
+    A metric agrees when both values are missing (None or NaN) or
+    ``|a - b| <= rtol * max(|a|, |b|)``. Cells present in only one table are skipped.
+
+    Args:
+        before: the reference table's results.
+        after: the table to compare with it.
+        rtol: the relative tolerance.
+
+    Returns:
+        One row per common cell: ``controller``, ``scenario``, ``failed_before``,
+        ``failed_after`` (failed arms), ``max_rel_diff`` (over the metrics both give),
+        ``changed`` (the names of the metrics that disagree, sorted).
+    """
+    if not (np.isfinite(rtol) and rtol >= 0):
+        raise ValueError(f"rtol must be a finite number >= 0, got {rtol}")
+    rows = []
+    for ctrl, scenarios in before.items():
+        for sc, m_a in scenarios.items():
+            m_b = after.get(ctrl, {}).get(sc)
+            if m_b is None:
+                continue
+            worst, changed = 0.0, []
+            for name in sorted(set(m_a) | set(m_b)):
+                a, b = m_a.get(name), m_b.get(name)
+                a = np.nan if a is None else float(a)
+                b = np.nan if b is None else float(b)
+                if np.isnan(a) and np.isnan(b):
+                    continue
+                scale = max(abs(a), abs(b))
+                rel = abs(a - b) / scale if scale > 0 else 0.0
+                if np.isnan(rel):  # one side missing
+                    rel = np.inf
+                worst = max(worst, rel)
+                if rel > rtol:
+                    changed.append(name)
+            rows.append(
+                {
+                    "controller": ctrl,
+                    "scenario": sc,
+                    "failed_before": int(m_a.get("n_failed", 0) or 0),
+                    "failed_after": int(m_b.get("n_failed", 0) or 0),
+                    "max_rel_diff": worst,
+                    "changed": changed,
+                }
+            )
+    return rows
+
+
+def comparison_markdown(rows: Sequence[Mapping[str, object]], rtol: float) -> str:
+    """:func:`compare_results` rows as a markdown table (one line per cell)."""
+    lines = [
+        f"| controller | scenario | failed arms before / after | max relative change | "
+        f"metrics changed (> {rtol:g}) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        changed = ", ".join(r["changed"]) if r["changed"] else "none"
+        lines.append(
+            f"| {r['controller']} | {r['scenario']} | {r['failed_before']} / "
+            f"{r['failed_after']} | {r['max_rel_diff']:.1e} | {changed} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,5 +1,13 @@
 """The plant: a simulated Panda behind an FCI-like torque interface, batched in MJX.
 
+Like the real Franka Control Interface, the plant has no soft joint limit that pushes an
+arm back: a joint that leaves its range by ``LIMIT_TOLERANCE`` triggers a reflex stop. The
+arm is flagged ``over_limit`` (it has failed) and held at rest just inside its range from
+the next tick on, with no torque and no external force; an arm whose simulation became
+non-finite (``diverged``) is held the same way. The arm's joint limits are therefore not
+constraint rows of MuJoCo's solve (:func:`make_plant` removes them); limits that model a
+physical stop of an experiment (the bottle's water travel) stay.
+
 One control tick (1 ms, the model timestep)::
 
     tau_cmd  --(non-finite -> 0, flagged)--> clip(+-TAU_MAX) --> rate limit (1000 Nm/s)
@@ -35,9 +43,10 @@ from mujoco import mjx
 from maic_jax import kinematics, panda
 from maic_jax.types import Obs
 
-#: A joint this far past its range (rad) marks the arm as over its limits.
+#: A joint this far past its range (rad) marks the arm as over its limits (a reflex stop).
 LIMIT_TOLERANCE = 0.02
-STOP_MARGIN = 0.01  # rad inside the joint range where step(stop_failed=True) holds an arm
+#: rad inside the joint range where :func:`step` holds an arm that was stopped.
+STOP_MARGIN = 0.01
 
 
 class Disturbance(NamedTuple):
@@ -122,11 +131,6 @@ class Plant:
     def nv(self) -> int:
         return int(self.mj_model.nv)
 
-    @property
-    def limit_constraint(self) -> bool:
-        """Whether the arm's joint limits are constraints of the solve (see make_plant)."""
-        return bool(self.mj_model.jnt_limited[: panda.N_JOINTS].all())
-
 
 #: Band attachment points: on link1 (outside the column, shoulder height) and on the
 #: link7 axis; the paper's band links the first link to the last one.
@@ -142,24 +146,31 @@ def without_arm_limits(mj_model: mujoco.MjModel) -> mujoco.MjModel:
     return mj_model
 
 
-def make_plant(mj_model: mujoco.MjModel | None = None, limit_constraint: bool = True) -> Plant:
+def make_plant(mj_model: mujoco.MjModel | None = None, **removed: object) -> Plant:
     """Wrap a C model (default: the bundled Panda) for MJX stepping.
 
-    ``limit_constraint=False`` takes the arm's seven joint limits out of the constraint
-    solve (on a copy of ``mj_model``, :func:`without_arm_limits`; a payload's own limits
-    stay). An arm inside its range
-    moves exactly as before, since a limit row only acts once a joint is past its range; an
-    arm that leaves it is not pushed back, so it is flagged ``over_limit`` at
-    ``LIMIT_TOLERANCE`` past the range. Meant with ``step(..., stop_failed=True)``, which
-    then holds that arm, as the Franka's reflex stops a robot at its limits. Without the
-    limit rows a batch skips MuJoCo's Newton solve (the bare step 1.5x faster at 128 arms on
-    the CPU, 1.6x on an H100: docs/performance.md attempt 18).
+    The arm's seven joint limits are taken out of the constraint solve (on a copy of
+    ``mj_model``, :func:`without_arm_limits`; a payload's own limits stay): an arm inside
+    its range moves as it would with them, since a limit row only acts once a joint is past
+    its range, and an arm that leaves its range is stopped by :func:`step` instead, as the
+    Franka's reflex stops a robot. Without the limit rows a batch also skips MuJoCo's
+    Newton solve (the bare step 1.5x faster at 128 arms on the CPU, 1.6x on an H100).
+
+    Args:
+        mj_model: the C model; its 7 actuators drive the arm joints.
+
+    Returns:
+        The :class:`Plant`.
     """
+    if removed:
+        raise TypeError(
+            f"make_plant() got {sorted(removed)}: the plant has one form, with a reflex stop "
+            "at the joint limits and no limit constraint; drop the argument"
+        )
     mj_model = panda.mj_model() if mj_model is None else mj_model
     if mj_model.nu != panda.N_JOINTS:
         raise ValueError(f"plant model must have 7 actuators, has {mj_model.nu}")
-    if not limit_constraint:
-        mj_model = without_arm_limits(mj_model)
+    mj_model = without_arm_limits(mj_model)
     model = mjx.put_model(mj_model)
     return Plant(
         mj_model=mj_model,
@@ -235,17 +246,23 @@ def step(
     model: mjx.Model,
     dist: Disturbance,
     state: PlantState,
-    tau_cmd: Array,
-    stop_failed: bool = False,
+    tau_cmd: Float[Array, "7"],
 ) -> PlantState:
     """Advance one tick under commanded torque ``tau_cmd`` (7,) Nm (on top of gravity).
 
-    ``stop_failed`` (static): an arm already flagged ``over_limit`` or ``diverged`` is held
-    at rest, its joints just inside their range, with no torque and no external force, as
-    the Franka's reflex stops a robot that leaves its joint range. Its flags stay set. A
-    batch's constraint solve iterates until every arm has converged, so one arm slamming
-    into its limits made a whole 64-arm gain search 1.8x slower (docs/sweeps.md); the
-    sweeps stop failed arms, the table and plots keep simulating them.
+    An arm already flagged ``over_limit`` or ``diverged`` is stopped: held at rest, its
+    joints just inside their range, with no torque and no external force, as the Franka's
+    reflex stops a robot that leaves its joint range. Its flags stay set.
+
+    Args:
+        plant: the static plant.
+        model: the MJX model to step (``plant.model`` or a randomised copy).
+        dist: this arm's scenario disturbance.
+        state: this arm's state.
+        tau_cmd: (7,) commanded torque, Nm.
+
+    Returns:
+        The state one tick (``model.opt.timestep``) later.
     """
     data = state.data
     dtype = data.qpos.dtype
@@ -263,18 +280,17 @@ def step(
     qfrc = qfrc.at[:n].set(-dist.friction * friction_torque(data.qvel[:n]))
     band_xfrc, _ = band_force(plant, dist, data)
     xfrc = band_xfrc + push_force(dist, t, data.xfrc_applied.shape[0], dtype)
-    stopped = (state.over_limit | state.diverged) if stop_failed else jnp.zeros((), bool)
-    if stop_failed:
-        lo = jnp.asarray(panda.Q_MIN, dtype) + STOP_MARGIN
-        hi = jnp.asarray(panda.Q_MAX, dtype) - STOP_MARGIN
-        held = jnp.zeros_like(data.qpos).at[:n].set(jnp.clip(data.qpos[:n], lo, hi))
-        data = data.replace(
-            qpos=jnp.where(stopped, held, data.qpos),
-            qvel=jnp.where(stopped, 0.0, data.qvel),
-        )
-        tau = jnp.where(stopped, 0.0, tau)
-        qfrc = jnp.where(stopped, 0.0, qfrc)
-        xfrc = jnp.where(stopped, 0.0, xfrc)
+    stopped = state.over_limit | state.diverged
+    lo = jnp.asarray(panda.Q_MIN, dtype) + STOP_MARGIN
+    hi = jnp.asarray(panda.Q_MAX, dtype) - STOP_MARGIN
+    held = jnp.zeros_like(data.qpos).at[:n].set(jnp.clip(data.qpos[:n], lo, hi))
+    data = data.replace(
+        qpos=jnp.where(stopped, held, data.qpos),
+        qvel=jnp.where(stopped, 0.0, data.qvel),
+    )
+    tau = jnp.where(stopped, 0.0, tau)
+    qfrc = jnp.where(stopped, 0.0, qfrc)
+    xfrc = jnp.where(stopped, 0.0, xfrc)
     data = data.replace(ctrl=tau, qfrc_applied=qfrc, xfrc_applied=xfrc)
     new = mjx.step(model, data)
 

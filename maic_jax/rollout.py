@@ -26,12 +26,13 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Bool, Float, Int
 from mujoco import mjx
 
 from maic_jax import kinematics
 from maic_jax import plant as plant_lib
 from maic_jax import scenarios as scen
-from maic_jax.types import Controller, Goal
+from maic_jax.types import Controller, Goal, Obs, PyTree
 
 PHASES = ("full", "transient", "steady")
 #: Errors accumulated per phase: name -> number of components per sample.
@@ -91,14 +92,26 @@ def make_goals(
     return Goal(q=q, ee=ee, image=image)
 
 
+#: Per-phase error sums of one error kind: ``n``, ``sum``, ``sq``, ``absmax``, each (3,)
+#: over the phases (full, transient, steady); ``n`` counts scalar samples.
+ErrorSums = dict[str, Float[Array, "3"]]
+
+
 class Carry(NamedTuple):
+    """The rollout's loop state for one arm (a leading arm axis once batched).
+
+    plant: the plant's state. ctrl: the controller's state. acc: error kind (:data:`ERRORS`)
+    -> :data:`ErrorSums`. image: (H, W) the camera frame held between frames (image sense
+    only, else None). reading: this tick's readings (:class:`~maic_jax.types.Obs` without
+    the image), taken at the end of the previous tick's plant step and carried, not
+    recomputed where they are used (see ``control_tick`` in :func:`simulate`).
+    """
+
     plant: plant_lib.PlantState
-    ctrl: Any
-    acc: dict
-    image: Any = None  # the camera frame held between frames (image sense only)
-    # this tick's readings (Obs, no image), taken at the end of the previous tick's plant
-    # step: computed once and carried, not recomputed where they are used (see control_tick)
-    reading: Any = None
+    ctrl: PyTree
+    acc: dict[str, ErrorSums]
+    image: Float[Array, "H W"] | None = None
+    reading: Obs | None = None
 
 
 def _zero_acc(dtype) -> dict:
@@ -142,26 +155,40 @@ def _block_sizes(tm: Timing, slow_every: int) -> int:
 
 
 def simulate(
+    *,
     plant: plant_lib.Plant,
     controller: Controller,
     tm: Timing,
-    params,
+    params: PyTree,
     dist: plant_lib.Disturbance,
-    key: jax.Array,
+    key: Array,
     model: mjx.Model,
     goals: Goal,
-    q0: jax.Array,
-    camera: Callable | None = None,
+    q0: Float[Array, "7"],
+    camera: Callable[[Array], Array] | None = None,
     log: bool = True,
     carry: Carry | None = None,
-    stop_failed: bool = False,
-):
-    """Run one arm through the protocol. Returns (final Carry, logs or None).
+) -> tuple[Carry, dict[str, Array] | None]:
+    """Run one arm through the protocol (keyword arguments only).
 
-    ``logs`` (one row per log tick): ``t`` (), ``q`` (7,), ``tau`` (7,), ``goal`` () index,
-    plus the controller's readout entries of rank <= 1. ``carry``: the initial Carry
-    (default :func:`initial_carry`). ``stop_failed``: hold an arm at rest once it has
-    failed (:func:`maic_jax.plant.step`).
+    Args:
+        plant: the static plant.
+        controller: the controller.
+        tm: the protocol's timing (static).
+        params: the controller's params.
+        dist: this arm's disturbance.
+        key: this arm's PRNG key (sensor noise).
+        model: the MJX model to step.
+        goals: the goal sequence, a leading goal axis (G, ...).
+        q0: (7,) rad, the start configuration.
+        camera: ``q -> (H, W)`` image, for a controller with the image sense.
+        log: record log rows.
+        carry: the initial Carry (default :func:`initial_carry`).
+
+    Returns:
+        ``(final Carry, logs or None)``; ``logs`` has one row per log tick: ``t`` (),
+        ``q`` (7,), ``tau`` (7,), ``goal`` () index, plus the controller's readout entries
+        of rank <= 1.
     """
     dtype = model.opt.timestep.dtype
     senses = controller.senses
@@ -169,7 +196,7 @@ def simulate(
     wants_image = "image" in senses
     slow = _block_sizes(tm, controller.slow_every)
     if wants_image and not slow:
-        raise ValueError("a controller with the image sense must set SLOW_EVERY (camera rate)")
+        raise ValueError("a controller with the image sense must set slow_every (the camera rate)")
     if wants_image and camera is None:
         raise ValueError("the controller needs images: pass a camera to the rollout")
     n_goals = goals.q.shape[0]
@@ -196,24 +223,28 @@ def simulate(
         q_true, _ = plant_lib.true_state(ps)
         acc = dict(c.acc)
         acc["goal"] = _accumulate(acc["goal"], q_true - goal.q, mask, True)
-        ps = plant_lib.step(plant, model, dist, ps, tau, stop_failed)
+        ps = plant_lib.step(plant, model, dist, ps, tau)
         # The next tick's readings, made here and carried across the loop boundary: made at
         # their point of use, XLA:CPU fused the sensor-noise draw (an erf_inv polynomial)
         # into the controller's wide fusions (MAIC-GP's 500-point kernel) and recomputed it
-        # for every element: ~250 us a tick (docs/performance.md, attempt 13).
+        # for every element: ~250 us a tick.
         reading = plant_lib.observe(dist, ps, tick_senses)
         return c._replace(plant=ps, ctrl=cs, acc=acc, reading=reading), None
 
     def ticks(c: Carry, n: int) -> Carry:
         return jax.lax.scan(control_tick, c, None, length=n)[0]
 
-    def slow_block(c: Carry, n: int) -> Carry:
-        """Camera frame and slow controller update, then ``n`` control ticks."""
+    def frame_and_slow_step(c: Carry) -> Carry:
+        """The camera frame (held until the next) and the controller's slow update."""
         image = camera(plant_lib.true_state(c.plant)[0]) if wants_image else c.image
         cs = c.ctrl
         if controller.slow_step is not None:
             cs = controller.slow_step(params, cs, read(c, image), goal_at(c.plant.tick))
-        return ticks(c._replace(ctrl=cs, image=image), n)
+        return c._replace(ctrl=cs, image=image)
+
+    def slow_block(c: Carry, n: int) -> Carry:
+        """Camera frame and slow controller update, then ``n`` control ticks."""
+        return ticks(frame_and_slow_step(c), n)
 
     def log_row(c: Carry):
         ps = c.plant
@@ -258,12 +289,7 @@ def simulate(
     if slow > tm.log_every:
         # blocks of `slow` ticks, each holding slow // log_every log periods
         def block(c: Carry, _):
-            image = camera(plant_lib.true_state(c.plant)[0]) if wants_image else c.image
-            cs = c.ctrl
-            if controller.slow_step is not None:
-                obs = read(c, image)
-                cs = controller.slow_step(params, cs, obs, goal_at(c.plant.tick))
-            c = c._replace(ctrl=cs, image=image)
+            c = frame_and_slow_step(c)
             return jax.lax.scan(log_period, c, None, length=slow // tm.log_every)
 
         carry, logs = jax.lax.scan(block, carry, None, length=tm.n_steps // slow)
@@ -277,12 +303,12 @@ def simulate(
 def initial_carry(
     plant: plant_lib.Plant,
     controller: Controller,
-    params,
+    params: PyTree,
     dist: plant_lib.Disturbance,
-    key: jax.Array,
+    key: Array,
     model: mjx.Model,
-    q0: jax.Array,
-    camera: Callable | None = None,
+    q0: Float[Array, "7"],
+    camera: Callable[[Array], Array] | None = None,
 ) -> Carry:
     """One arm's state at t = 0: plant at ``q0``, the controller's ``init`` on its first
     readings (and first camera frame), zero error sums."""
@@ -296,15 +322,32 @@ def initial_carry(
     return Carry(ps, cs, _zero_acc(dtype), image0, reading)
 
 
-class Result(NamedTuple):
-    """Batched outcome: ``acc`` per-arm error sums, ``flags`` per-arm safety flags,
-    ``logs`` (arms, n_logs, ...) or None, ``final_ctrl`` the controllers' final states,
-    ``final`` the whole final Carry or None (``make_runner(keep_final=...)``)."""
+class Flags(NamedTuple):
+    """Per-arm safety flags, each with the arm axis A.
 
-    acc: dict
-    flags: dict
-    logs: dict | None
-    final_ctrl: Any
+    n_bad_torque: ticks whose commanded torque was non-finite. over_limit: a joint left its
+    range (a reflex stop: the arm was held from then on). diverged: the simulation became
+    non-finite.
+    """
+
+    n_bad_torque: Int[Array, " A"]
+    over_limit: Bool[Array, " A"]
+    diverged: Bool[Array, " A"]
+
+
+class Result(NamedTuple):
+    """Batched outcome of a runner, every leaf with the arm axis A first.
+
+    acc: error kind -> :data:`ErrorSums` with shapes (A, 3). flags: name -> (A,) flags
+    (the fields of :class:`Flags`). logs: name -> (A, n_logs, ...) or None
+    (:func:`simulate`). final_ctrl: the controllers' final states. final: the whole final
+    :class:`Carry` or None (``make_runner(keep_final=...)``).
+    """
+
+    acc: dict[str, ErrorSums]
+    flags: dict[str, Array]
+    logs: dict[str, Array] | None
+    final_ctrl: PyTree
     final: Carry | None
 
 
@@ -317,10 +360,10 @@ def make_runner(
     model_in_axes=None,
     camera: Callable | None = None,
     log: bool = True,
-    stop_failed: bool = False,
     keep_final: bool = False,
     arm_chunk: int | None = None,
-):
+    **removed: object,
+) -> Callable[..., Result]:
     """A jitted batched rollout ``(params, dists, keys, model, goals, q0) -> Result``.
 
     ``dists`` and ``keys`` carry the arm axis (0); ``params`` and ``model`` are shared
@@ -328,25 +371,42 @@ def make_runner(
     randomisation: ``model_in_axes=scenarios.model_in_axes(model)``). ``model=None`` runs
     ``plant.model`` as constants of the compiled program, which XLA can fold into MJX's
     step: 7% faster on the CPU than the model passed as an argument, but 10% slower on an
-    H100 (``bench/loop_overhead.py``; docs/performance.md attempts 19 and 21).
-    :func:`model_arg` gives the backend's better choice.
-    ``stop_failed``: failed arms are held at rest (:func:`maic_jax.plant.step`), for sweeps
-    that discard them. ``keep_final``: return the whole final Carry (the MJX data of every
-    arm) in ``Result.final``; off, XLA drops the loop's carried MJX fields that nothing reads
-    (attempt 19).
+    H100 (``bench/loop_overhead.py``); :func:`model_arg` gives the backend's better choice.
+    An arm that fails (a joint out of range, a diverged state) is held at rest from then on
+    (:func:`maic_jax.plant.step`).
 
-    ``arm_chunk``: run the arms ``arm_chunk`` at a time inside the one compiled program
-    (a ``jax.lax.map`` over chunks, each chunk vmapped as above, the remainder vmapped once
-    more). Every intermediate array is then a chunk's, not the batch's: the device holds
-    the whole batch's inputs and results but only one chunk's working state, and XLA
-    compiles chunk-sized kernels. For batches past what one vmapped program compiles or
-    fits (docs/performance.md, attempt 26), and on a CPU for speed at tens of thousands of
-    arms (attempt 27: a chunk's working state stays small; ``python -m bench --only
-    arm_chunk`` measures the sizes against one vmap). Each arm's arithmetic is
-    unchanged; XLA may fuse a chunk's shapes differently, so results agree to rounding
-    (1e-12 relative in float64, ``tests/test_aic_uaic.py``). Needs ``model_in_axes=None``
-    and ``params_in_axes`` None or 0.
+    Args:
+        plant: the static plant.
+        controller: the controller.
+        tm: the protocol's timing.
+        params_in_axes: ``in_axes`` of the params (None: shared; 0: one set per arm).
+        model_in_axes: ``in_axes`` of the model (None: shared).
+        camera: ``q -> (H, W)`` image, for a controller with the image sense.
+        log: record log rows (``Result.logs``).
+        keep_final: return the whole final Carry (the MJX data of every arm) in
+            ``Result.final``; off, XLA drops the loop's carried MJX fields that nothing
+            reads, which saves their memory traffic.
+        arm_chunk: run the arms ``arm_chunk`` at a time inside the one compiled program
+            (a ``jax.lax.map`` over chunks, each chunk vmapped as above, the remainder
+            vmapped once more). Every intermediate array is then a chunk's, not the
+            batch's: the device holds the whole batch's inputs and results but only one
+            chunk's working state, and XLA compiles chunk-sized kernels. For batches past
+            what one vmapped program compiles or fits in GPU memory, and on a CPU for speed
+            at tens of thousands of arms, where a chunk's working state stays in cache
+            (``python -m bench --only arm_chunk`` measures chunk sizes against one vmap).
+            Each arm's arithmetic is unchanged; XLA may fuse a chunk's shapes differently,
+            so results agree to rounding (1e-12 relative in float64). Needs
+            ``model_in_axes=None`` and ``params_in_axes`` None or 0.
+
+    Returns:
+        The jitted runner; its ``model`` argument is ``plant.model``, a batched model, or
+        None (see above).
     """
+    if removed:
+        raise TypeError(
+            f"make_runner() got {sorted(removed)}: the plant always stops a failed arm "
+            "(a reflex stop at the joint limits); drop the argument"
+        )
     if arm_chunk is not None:
         if isinstance(arm_chunk, bool) or not isinstance(arm_chunk, int) or arm_chunk < 1:
             raise ValueError(f"arm_chunk must be a positive int or None, got {arm_chunk!r}")
@@ -363,29 +423,13 @@ def make_runner(
         model = resolve(model)
         return initial_carry(plant, controller, params, dist, key, model, q0, camera)
 
+    static = dict(plant=plant, controller=controller, tm=tm, camera=camera, log=log)
+
     def one(params, dist, key, model, goals, q0, carry):
-        model = resolve(model)
-        carry, logs = simulate(
-            plant,
-            controller,
-            tm,
-            params,
-            dist,
-            key,
-            model,
-            goals,
-            q0,
-            camera,
-            log,
-            carry,
-            stop_failed,
-        )
+        arrays = dict(params=params, dist=dist, key=key, model=resolve(model), goals=goals, q0=q0)
+        carry, logs = simulate(**static, **arrays, carry=carry)
         ps = carry.plant
-        flags = {
-            "n_bad_torque": ps.n_bad_torque,
-            "over_limit": ps.over_limit,
-            "diverged": ps.diverged,
-        }
+        flags = Flags(ps.n_bad_torque, ps.over_limit, ps.diverged)._asdict()
         final = carry if keep_final else None
         return Result(acc=carry.acc, flags=flags, logs=logs, final_ctrl=carry.ctrl, final=final)
 
@@ -397,7 +441,7 @@ def make_runner(
         # as the tick counter and the error sums start unbatched and become batched in the
         # body; vmap's scan rule then batches the body twice to find that fixed point, at
         # every level of the nested scans (log period, camera block, ticks): most of the
-        # rollout's tracing time (docs/performance.md, attempt 10).
+        # rollout's tracing time.
         if model is None and model_in_axes is not None:
             raise ValueError("model_in_axes is set: pass the batched model, not None")
         carry = jax.vmap(init, in_axes=axes)(params, dist, key, model, goals, q0)
@@ -436,7 +480,7 @@ def make_runner(
 
 def fold_model_default() -> bool:
     """Whether the plant's model runs folded into a compiled rollout by default: on a CPU
-    backend (attempt 19 in docs/performance.md), not on a GPU (attempt 21)."""
+    backend (7% faster), not on a GPU (10% slower on an H100; ``bench/loop_overhead.py``)."""
     return jax.default_backend() == "cpu"
 
 

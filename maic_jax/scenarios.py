@@ -173,9 +173,9 @@ def build_mj_model(sc: Scenario) -> mujoco.MjModel:
     return spec.compile()
 
 
-def build_plant(sc: Scenario, limit_constraint: bool = True) -> plant_lib.Plant:
-    """The plant of a scenario (``limit_constraint``: see :func:`plant.make_plant`)."""
-    return plant_lib.make_plant(build_mj_model(sc), limit_constraint)
+def build_plant(sc: Scenario, **removed: object) -> plant_lib.Plant:
+    """The plant of a scenario (:func:`maic_jax.plant.make_plant` of its C model)."""
+    return plant_lib.make_plant(build_mj_model(sc), **removed)
 
 
 def sample_disturbance(

@@ -8,7 +8,7 @@
 
 Methods: ``grid`` (k^d points), ``random``, ``sobol``, ``halton`` (vmapped over params, the
 arm axis sharded over all devices) and ``grad`` (Adam through the differentiable MJX
-rollout, see :mod:`maic_jax.sweep`). Objective: ``loss`` = mean squared joint goal error
+rollout, see :mod:`maic_jax.sweep.gradients`). Objective: ``loss`` = mean squared joint goal error
 over the protocol (rad^2). Outputs in ``--out`` (default ``runs/gain_search/<controller>``):
 ``trials.csv`` (every trial, appended per chunk; a killed run resumes), ``best_params.json``
 (load with ``maic_jax.sweep.load_params``), ``summary.json`` and ``search.png``.
@@ -21,28 +21,22 @@ import argparse
 import time
 from pathlib import Path
 
-import maic_jax  # noqa: F401  (XLA CPU flag before jax starts)
+import _script
 
 METHODS = ("sobol", "halton", "random", "grid", "grad")
 
 
-def parse(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parse() -> argparse.ArgumentParser:
+    ap = _script.parser(__doc__, "runs/gain_search/<controller>", resumable=True, distributed=True)
     ap.add_argument("--controller", default=None, help="default: aic if present, else ic")
     ap.add_argument("--scenario", default="vanilla")
     ap.add_argument("--method", default="sobol", choices=METHODS)
     ap.add_argument("--n", type=int, default=64, help="trials (grid: k^d <= n points)")
     ap.add_argument("--chunk", type=int, default=32, help="trials per chunk (one batch)")
-    ap.add_argument("--full", action="store_true", help="the full protocol (default: quick)")
-    ap.add_argument("--duration", type=float, default=None, help="seconds (default: protocol)")
-    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
         "--dim", action="append", default=[], help="FIELD=LOW:HIGH[:lin|log][:value|scale]"
     )
     ap.add_argument("--fields", default="", help="comma-separated fields to search (default all)")
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--fresh", action="store_true", help="start over instead of resuming")
-    ap.add_argument("--no-plot", action="store_true")
     g = ap.add_argument_group("gradient search (--method grad)")
     g.add_argument("--init", default=None, help="params JSON to start from (default: defaults)")
     g.add_argument("--steps", type=int, default=10)
@@ -52,26 +46,20 @@ def parse(argv=None) -> argparse.Namespace:
     g.add_argument("--window", type=int, default=1000, help="ticks per checkpointed window")
     g.add_argument("--truncate", action="store_true", help="truncated backprop at windows")
     g.add_argument("--grad-mode", default="reverse", choices=("reverse", "forward"))
-    d = ap.add_argument_group("several processes (jax.distributed)")
-    d.add_argument("--coordinator", default=None)
-    d.add_argument("--num-processes", type=int, default=None)
-    d.add_argument("--process-id", type=int, default=None)
-    return ap.parse_args(argv)
+    return ap
 
 
 def main(argv=None) -> int:
-    a = parse(argv)
-    from maic_jax import sweep
+    return _script.main(parse(), run, argv)
 
-    sweep.init_distributed(a.coordinator, a.num_processes, a.process_id)
-    from maic_jax import precision
 
-    precision.configure()
+def run(a: argparse.Namespace) -> int:
     import numpy as np
 
     from maic_jax import controllers as registry
     from maic_jax import scenarios as scen
     from maic_jax import search_space as ss
+    from maic_jax import sweep
 
     name = a.controller or ("aic" if "aic" in registry.names() else "ic")
     ctrl = registry.get(name)
@@ -197,9 +185,7 @@ def main(argv=None) -> int:
             table, ["loss", "goal_rmse_full", "goal_rmse_steady", "goal_std_steady"]
         ),
     }
-    from maic_jax import metrics
-
-    (out / "summary.json").write_text(metrics.to_json(summ) + "\n")
+    _script.write_json(out / "summary.json", summ)
     if not a.no_plot:
         _plot(out / "search.png", table, cols, space, name, a.method)
     n_failed = int(np.sum(table["failed"]))
@@ -229,11 +215,9 @@ def _write_table(path: Path, table: dict) -> None:
 
 
 def _plot(path: Path, table: dict, cols: list, space, name: str, method: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    plt = _script.pyplot()
 
     ok = ~np.asarray(table["failed"], bool)
     if method == "grad":
@@ -270,12 +254,8 @@ def _plot(path: Path, table: dict, cols: list, space, name: str, method: str) ->
             axes[j // ncol][j % ncol].axis("off")
         axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{name}: {method} search")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _script.save_figure(fig, path)
 
 
 if __name__ == "__main__":
-    from maic_jax.sweep import run_script
-
-    run_script("gain_search", main)
+    _script.run_script("gain_search", main)

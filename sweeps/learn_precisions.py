@@ -4,16 +4,16 @@
     python sweeps/learn_precisions.py --controller uaic --steps 20 --rate 0.5
 
 (a) online: the controller descends F in its log-precisions while it runs
-    (:func:`maic_jax.sweep.online_precisions`; the 1/2 log|Sigma| terms of F make the
-    minimum Sigma = E[eps^2] instead of Sigma -> infinity);
+    (:func:`maic_jax.controllers.online_precision.online_precisions`; the 1/2 log|Sigma|
+    terms of F make the minimum Sigma = E[eps^2] instead of Sigma -> infinity);
 (b) offline: Adam on the log-variances by gradients of the task loss (mean squared joint
     goal error) through the MJX rollout of the vanilla protocol
     (:func:`maic_jax.sweep.grad_search`).
 
 Both are compared with the hand-tuned defaults (the controller's default preset) on every
 experiment (Table 1 metrics). Outputs in ``--out`` (default
-``runs/learn_precisions/<controller>``): ``summary.json``, ``table.md``,
-``learned_params.json`` (b), ``online_variances.json`` (a) and ``compare.png``.
+``runs/learn_precisions/<controller>``): ``summary.json`` (with the final online
+variances of (a)), ``table.md``, ``learned_params.json`` (b) and ``compare.png``.
 """
 
 from __future__ import annotations
@@ -22,17 +22,15 @@ import argparse
 import time
 from pathlib import Path
 
-import maic_jax  # noqa: F401  (XLA CPU flag before jax starts)
+import _script
 
 COLUMNS = ("goal_rmse_transient", "goal_rmse_steady", "goal_std_steady", "perception_rmse_full")
 
 
-def parse(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parse() -> argparse.ArgumentParser:
+    ap = _script.parser(__doc__, "runs/learn_precisions/<controller>")
     ap.add_argument("--controller", default="aic")
     ap.add_argument("--scenarios", default="vanilla,inertial,constraint,human,noisy")
-    ap.add_argument("--full", action="store_true", help="the full protocol (default: quick)")
-    ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--rate", type=float, default=0.2, help="(a) rate of d log Pi / dt")
     ap.add_argument("--steps", type=int, default=8, help="(b) Adam steps")
     ap.add_argument("--lr", type=float, default=0.3, help="(b) Adam step in log-variance")
@@ -44,22 +42,21 @@ def parse(argv=None) -> argparse.Namespace:
     )
     ap.add_argument("--truncate", action="store_true", help="(b) truncated backprop")
     ap.add_argument("--window", type=int, default=1000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=None)
     ap.add_argument("--skip", default="", help="comma-separated: online, grad")
-    return ap.parse_args(argv)
+    return ap
 
 
 def main(argv=None) -> int:
-    a = parse(argv)
-    from maic_jax import precision
+    return _script.main(parse(), run, argv)
 
-    precision.configure()
+
+def run(a: argparse.Namespace) -> int:
     import numpy as np
 
     from maic_jax import controllers as registry
     from maic_jax import metrics, sweep
     from maic_jax import search_space as ss
+    from maic_jax.controllers.online_precision import online_precisions
 
     ctrl = registry.get(a.controller)
     base = ctrl.default_params()
@@ -125,7 +122,7 @@ def main(argv=None) -> int:
         ctrl, sets, scenarios, quick=not a.full, duration_s=a.duration, seed=a.seed
     )
     if "online" not in skip:
-        online = sweep.online_precisions(ctrl, rate=a.rate)
+        online = online_precisions(ctrl, rate=a.rate)
         res = sweep.evaluate_experiments(
             online,
             {"online-F": base},
@@ -153,11 +150,12 @@ def main(argv=None) -> int:
         for lab, per in results.items()
     }
     doc["results"] = agg
-    (out / "summary.json").write_text(metrics.to_json(doc) + "\n")
+    _script.write_json(out / "summary.json", doc)
     md = _table(agg, scenarios)
     (out / "table.md").write_text(md)
     print(md)
-    _plot(out / "compare.png", agg, scenarios, ctrl.name)
+    if not a.no_plot:
+        _plot(out / "compare.png", agg, scenarios, ctrl.name)
     return 0
 
 
@@ -175,30 +173,27 @@ def _table(agg: dict, scenarios: list) -> str:
 
 
 def _plot(path: Path, agg: dict, scenarios: list, name: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    plt = _script.pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     labels = list(agg)
     w = 0.8 / len(labels)
     for ax, col in zip(axes, ("goal_rmse_transient", "goal_rmse_steady"), strict=True):
+        positive = False
         for i, lab in enumerate(labels):
-            v = [agg[lab][s].get(col, np.nan) for s in scenarios]
+            v = np.array([agg[lab][s].get(col) for s in scenarios], float)  # None -> NaN
+            positive |= bool(np.any(v > 0))
             ax.bar(np.arange(len(scenarios)) + i * w, v, w, label=lab)
         ax.set_xticks(np.arange(len(scenarios)) + 0.4 - w / 2, scenarios, fontsize=8)
-        ax.set_yscale("log")
+        if positive:  # a protocol too short for a steady phase has no values to log-scale
+            ax.set_yscale("log")
         ax.set_ylabel(f"{col.replace('_', ' ')} [rad]")
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{name}: hand-tuned vs learned variances")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _script.save_figure(fig, path)
 
 
 if __name__ == "__main__":
-    from maic_jax.sweep import run_script
-
-    run_script("learn_precisions", main)
+    _script.run_script("learn_precisions", main)

@@ -21,43 +21,31 @@ import sys
 import time
 from pathlib import Path
 
-import maic_jax  # noqa: F401  (XLA CPU flag before jax starts)
+import _script
 
 METRICS = ("goal_rmse_transient", "goal_rmse_steady", "goal_std_transient", "goal_std_steady")
 
 
-def parse(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def parse() -> argparse.ArgumentParser:
+    ap = _script.parser(__doc__, "runs/monte_carlo", resumable=True, distributed=True)
     ap.add_argument("--controllers", default="", help="comma-separated (default: all present)")
     ap.add_argument("--n", type=int, default=32, help="trials per controller")
     ap.add_argument("--chunk", type=int, default=16)
-    ap.add_argument("--full", action="store_true", help="the full protocol (default: quick)")
-    ap.add_argument("--duration", type=float, default=None)
-    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tol", type=float, default=0.05, help="steady goal RMSE for success (rad)")
     ap.add_argument("--no-payload", action="store_true", help="the bare arm (no bottle)")
     ap.add_argument("--params", action="append", default=[], help="NAME=FILE params to use")
-    ap.add_argument("--out", default="runs/monte_carlo")
-    ap.add_argument("--fresh", action="store_true")
-    ap.add_argument("--no-plot", action="store_true")
-    ap.add_argument("--coordinator", default=None)
-    ap.add_argument("--num-processes", type=int, default=None)
-    ap.add_argument("--process-id", type=int, default=None)
-    return ap.parse_args(argv)
+    return ap
 
 
 def main(argv=None) -> int:
-    a = parse(argv)
-    from maic_jax import sweep
+    return _script.main(parse(), run, argv)
 
-    sweep.init_distributed(a.coordinator, a.num_processes, a.process_id)
-    from maic_jax import precision
 
-    precision.configure()
+def run(a: argparse.Namespace) -> int:
     import numpy as np
 
     from maic_jax import controllers as registry
-    from maic_jax import metrics
+    from maic_jax import sweep
 
     if a.n < 1 or a.chunk < 1:
         raise ValueError("--n and --chunk must be >= 1")
@@ -70,7 +58,7 @@ def main(argv=None) -> int:
     files = dict(kv.split("=", 1) for kv in a.params)
     params = {n: sweep.load_params(f, n) for n, f in files.items()}
     sc = sweep.MC_SCENARIO if not a.no_payload else sweep.MC_SCENARIO._replace(bottle=None)
-    out = Path(a.out)
+    out = Path(a.out or "runs/monte_carlo")
     results, tables = {}, {}
     for ctrl in ctrls:
         t0 = time.perf_counter()
@@ -129,7 +117,7 @@ def main(argv=None) -> int:
         "ranges": sweep.MCRanges()._asdict(),
         "results": results,
     }
-    (out / "summary.json").write_text(metrics.to_json(doc) + "\n")
+    _script.write_json(out / "summary.json", doc)
     if not a.no_plot:
         _plot(out, tables, results, a.tol)
     return 0
@@ -141,11 +129,9 @@ def _get(s, k, stat):
 
 
 def _plot(out: Path, tables: dict, results: dict, tol: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    plt = _script.pyplot()
 
     fig, axes = plt.subplots(1, len(METRICS), figsize=(4 * len(METRICS), 3.3))
     for ax, m in zip(axes, METRICS, strict=True):
@@ -163,19 +149,13 @@ def _plot(out: Path, tables: dict, results: dict, tol: float) -> None:
         if "steady" in m and "rmse" in m:
             ax.axhline(tol, ls="--", c="k", lw=0.8)
     axes[0].set_ylabel("rad")
-    fig.tight_layout()
-    fig.savefig(out / "metrics.png", dpi=110)
-    plt.close(fig)
+    _script.save_figure(fig, out / "metrics.png")
     fig, ax = plt.subplots(figsize=(4, 3))
     ax.bar(list(results), [r["success_rate"] for r in results.values()])
     ax.set_ylim(0, 1)
     ax.set_ylabel(f"success rate (steady RMSE < {tol} rad)")
-    fig.tight_layout()
-    fig.savefig(out / "success.png", dpi=110)
-    plt.close(fig)
+    _script.save_figure(fig, out / "success.png")
 
 
 if __name__ == "__main__":
-    from maic_jax.sweep import run_script
-
-    run_script("monte_carlo", main)
+    _script.run_script("monte_carlo", main)

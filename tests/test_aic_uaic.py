@@ -327,10 +327,9 @@ def test_runner_in_arm_chunks_equals_one_vmap_over_every_arm():
     # arm_chunk splits the arms inside the one program (attempt 26): 10 arms in chunks of 4
     # are two full chunks and a remainder of 2. A gain sweep's per-arm params are split with
     # the arms; shared params are closed over (the same gains stacked must give the same),
-    # here in chunks of 5: no remainder. The sweeps' plant (no joint-limit constraint):
-    # its programs compile faster, and the chunks' bookkeeping does not depend on the plant
+    # here in chunks of 5: no remainder.
     sc = scen.get("vanilla", hold_s=0.05, transient_s=0.025)
-    plant = scen.build_plant(sc, limit_constraint=False)
+    plant = scen.build_plant(sc)
     dtype = plant.model.opt.timestep.dtype
     ctrl = controllers.get("aic")
     tm = rollout.timing(sc, plant.dt, 0.06)

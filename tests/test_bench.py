@@ -15,13 +15,16 @@ def _scan_hlo(n: int) -> str:
     return f.lower(jnp.arange(16.0)).compile().as_text()
 
 
-def _run_gpu_suite(tmp_path, part: str, **env_vars: str):
-    """Run ``bash bench/gpu_suite.sh OUT <part>`` on this machine with ``env_vars`` (results in
-    ``tmp_path/r``, ``XLA_FLAGS`` and the remat setting cleared); returns OUT. The suite makes
-    the GPU figures on the device machine, where a broken script costs a device call."""
+def _run_gpu_suite(tmp_path, part: str, *flags: str) -> dict:
+    """Run ``bash bench/gpu_suite.sh OUT <part> <flags>`` on this machine (results in
+    ``tmp_path/r``, ``XLA_FLAGS`` and the remat setting cleared); returns the JSON files packed
+    into ``OUT/results.tgz``, by name. The suite makes the GPU figures on the device machine,
+    where a broken script costs a device call."""
+    import json
     import os
     import subprocess
     import sys
+    import tarfile
     from pathlib import Path
 
     root = Path(__file__).resolve().parent.parent
@@ -29,14 +32,18 @@ def _run_gpu_suite(tmp_path, part: str, **env_vars: str):
         **os.environ,
         "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
         "BENCH_TMP": str(tmp_path / "r"),
-        **env_vars,
     }
     env.pop("XLA_FLAGS", None)
     env.pop("JAX_COMPILER_ENABLE_REMAT_PASS", None)
     out = tmp_path / "out"
-    subprocess.run(["bash", "bench/gpu_suite.sh", str(out), part], cwd=root, env=env,
+    subprocess.run(["bash", "bench/gpu_suite.sh", str(out), part, *flags], cwd=root, env=env,
                    check=True, capture_output=True, timeout=400)  # fmt: skip
-    return out
+    with tarfile.open(out / "results.tgz") as tar:
+        return {
+            Path(m.name).name: json.load(tar.extractfile(m))
+            for m in tar.getmembers()
+            if m.name.endswith(".json")
+        }
 
 
 def test_kernels_per_run_counts_a_loop_body_once_per_trip():
@@ -46,14 +53,13 @@ def test_kernels_per_run_counts_a_loop_body_once_per_trip():
     assert a - 7 * per_trip >= 0  # what runs once, outside the loop
 
 
-def test_the_readings_floor_runs_the_readings(monkeypatch):
+def test_the_readings_floor_runs_the_readings():
     # bench/closed_loop.py's floors: the noise draw must be part of the timed program (an
     # unused scan output is dropped by XLA, and the floor then measured nothing)
     import bench.closed_loop as closed_loop
 
-    monkeypatch.setenv("BENCH_STEPS", "10")
     res = closed_loop.run(
-        quick=True, controllers=("plant-step", "plant-step+readings"), batches=[2], plants=["sweep"]
+        quick=True, controllers=("plant-step", "plant-step+readings"), batches=[2], steps=10
     )
     rows = {r["controller"]: r for r in res["throughput"]}
     assert not res["errors"] and set(rows) == {"plant-step", "plant-step+readings"}
@@ -128,31 +134,73 @@ def test_an_out_of_memory_case_is_saved_at_once(monkeypatch, tmp_path):
         def compile(self):
             return "compiled"
 
-    monkeypatch.setenv("BENCH_STEPS", "5")
     monkeypatch.setenv("BENCH_PARTIAL_DIR", str(tmp_path))
     monkeypatch.setattr(closed_loop, "prepare", lambda *a: (Lowered(), lambda: (), 5))
     monkeypatch.setattr(closed_loop, "measure", out_of_memory)
-    res = closed_loop.run(quick=True, controllers=("plant-step",), batches=[2, 4], plants=["sweep"])
+    monkeypatch.setattr(closed_loop, "numpy_aic_baseline", lambda *a: 1.0)
+    res = closed_loop.run(quick=True, controllers=("plant-step",), batches=[2, 4], steps=5)
     assert res["throughput"] == []
-    assert res["errors"]["plant-step@2@sweep"].startswith("RuntimeError: RESOURCE_EXHAUSTED")
-    assert res["errors"]["plant-step@4@sweep"] == "not run: plant-step failed at 2 arms"
+    assert res["errors"]["plant-step@2"].startswith("RuntimeError: RESOURCE_EXHAUSTED")
+    assert res["errors"]["plant-step@4"] == "not run: plant-step failed at 2 arms"
     (saved,) = tmp_path.glob("closed_loop_partial-*.json")
     assert json.loads(saved.read_text())["errors"] == res["errors"]
 
 
-def test_the_gpu_suite_memory_part_records_its_compiler_settings(tmp_path):
-    # its `mem` part, run here on a tiny case, must leave a result whose metadata says the
-    # remat pass and the autotuners were off (attempts 24 and 25)
-    import json
-    import tarfile
-
-    out = _run_gpu_suite(tmp_path, "mem", BENCH_STEPS="3", BENCH_CONTROLLERS="plant-step",
-                         BENCH_BATCHES="2", BENCH_PLANTS="sweep", CLOSED_S="300")  # fmt: skip
-    with tarfile.open(out / "results-mem.tgz") as tar:
-        res = json.load(tar.extractfile("./closed_loop-cpu.json"))
-    assert [r["batch"] for r in res["throughput"]] == [2]
+def test_the_gpu_suite_memory_limit_part_records_its_compiler_settings(tmp_path):
+    # run here on a tiny case: the result, under the part's name, must say the remat pass
+    # and (with --no-autotune) the autotuners were off; the flags override the part's own
+    res = _run_gpu_suite(tmp_path, "memory_limit", "--no-autotune", "--controllers",
+                         "plant-step", "--batches", "2", "--steps", "3")  # fmt: skip
+    res = res["closed_loop_memory_limit-cpu.json"]
+    assert [(r["controller"], r["batch"], r["n_steps"]) for r in res["throughput"]] == [
+        ("plant-step", 2, 3)
+    ]
     assert res["compiler_remat_pass"] is False
     assert "--xla_gpu_autotune_level=0" in res["xla_flags"]
+
+
+def test_the_gpu_suite_aic_ratio_part_records_both_throughputs_and_their_ratio(tmp_path):
+    # the issue's target (plant + AIC at 1000x C MuJoCo + numpy): the part's JSON carries
+    # the baseline, each row's ratio against it and the target's verdict, under its own name
+    res = _run_gpu_suite(tmp_path, "aic_ratio", "--batches", "4", "--steps", "10",
+                         "--box", "300")  # fmt: skip
+    res = res["closed_loop_aic_ratio-cpu.json"]
+    (row,) = res["throughput"]
+    assert (row["controller"], row["batch"], row["n_steps"]) == ("aic", 4, 10)
+    assert len(row["timed_s"]) == 3 and row["finite"]  # the part's best of 3 calls
+    base = res["baseline_c_mujoco_numpy_aic_steps_per_s"]
+    assert row["ratio_vs_c_mujoco_numpy_aic"] == row["arm_steps_per_s"] / base
+    target = res["target"]
+    assert target["ratio_vs_c_mujoco_numpy_aic"] == 1000.0 and target["best_batch"] == 4
+    assert target["met"] is (row["ratio_vs_c_mujoco_numpy_aic"] >= 1000.0)
+    assert res["device_kind"] and "--tag aic_ratio" in res["command"]
+
+
+def test_bench_flags_reach_each_benchmarks_run(monkeypatch, tmp_path):
+    # `python -m bench` passes the options given to run() as keyword arguments, names the
+    # result with --tag, and refuses an option a benchmark does not take or a bad value
+    import json
+
+    import pytest
+
+    import bench.__main__ as cli
+    import bench.loop_overhead as loop_overhead
+
+    seen = {}
+
+    def fake_run(quick=False, batches=None, steps=None, repeats=3):
+        seen.update(quick=quick, batches=batches, steps=steps, repeats=repeats)
+        return {"rows": []}
+
+    monkeypatch.setattr(loop_overhead, "run", fake_run)
+    argv = ["--only", "loop_overhead", "--out", str(tmp_path), "--batches", "8,16",
+            "--steps", "5", "--tag", "t"]  # fmt: skip
+    assert cli.main(argv) == 0
+    assert seen == {"quick": False, "batches": [8, 16], "steps": 5, "repeats": 3}
+    assert json.loads((tmp_path / "loop_overhead_t-cpu.json").read_text())["rows"] == []
+    assert cli.main([*argv, "--arm-chunk", "4"]) == 2  # loop_overhead takes no arm_chunk
+    with pytest.raises(SystemExit):
+        cli.parse(["--arm-chunks", "16,0"])
 
 
 def test_compile_scaling_reports_the_bytes_of_each_size(monkeypatch, tmp_path):
@@ -160,12 +208,10 @@ def test_compile_scaling_reports_the_bytes_of_each_size(monkeypatch, tmp_path):
     # footprint must grow with the batch, and each row must be saved as it is compiled
     import json
 
-    import pytest
-
     import bench.compile_scaling as compile_scaling
 
     monkeypatch.setenv("BENCH_PARTIAL_DIR", str(tmp_path))
-    res = compile_scaling.run(controllers=["plant-step"], batches=[2, 4096], plants=["sweep"])
+    res = compile_scaling.run(controllers=["plant-step"], batches=[2, 4096])
     assert not res["errors"] and [r["batch"] for r in res["compile"]] == [2, 4096]
     small, big = res["compile"]
     assert big["device_bytes"] > 1000 * small["device_bytes"] / 2 > 0
@@ -175,65 +221,24 @@ def test_compile_scaling_reports_the_bytes_of_each_size(monkeypatch, tmp_path):
     assert big["largest_array_elements_per_arm"] >= 7
     (saved,) = tmp_path.glob("compile_scaling_partial-*.json")
     assert json.loads(saved.read_text())["compile"] == json.loads(json.dumps(res["compile"]))
-    with pytest.raises(ValueError, match="unknown plant"):
-        compile_scaling.run(plants=["moon"])
 
 
-def test_arm_chunk_asked_reads_bench_arm_chunk(monkeypatch):
-    # $BENCH_ARM_CHUNK chunks a controller's rollout only where the batch is larger than a
-    # chunk; the plant-only cases are never chunked, so their rows must not say they were
-    import pytest
+def test_a_rollout_is_chunked_only_where_the_batch_is_larger_than_a_chunk():
+    # the plant-only cases are never chunked, so their rows must not say they were
+    from bench.closed_loop import chunk_for
 
-    from bench.closed_loop import arm_chunk_asked
-
-    monkeypatch.delenv("BENCH_ARM_CHUNK", raising=False)
-    assert arm_chunk_asked(10**6, "aic") is None
-    monkeypatch.setenv("BENCH_ARM_CHUNK", "1024")
-    assert arm_chunk_asked(4096, "aic") == 1024
-    assert arm_chunk_asked(1024, "aic") is None and arm_chunk_asked(4096, "plant-step") is None
-    monkeypatch.setenv("BENCH_ARM_CHUNK", "0")
-    with pytest.raises(ValueError, match="BENCH_ARM_CHUNK"):
-        arm_chunk_asked(4096, "aic")
-
-
-def test_the_gpu_suite_limit_part_keeps_each_controllers_result_and_its_settings(tmp_path):
-    # the `limit` part runs the `chunk` part (attempt 26: one closed loop per controller in
-    # arm chunks) twice, MAIC-GP's specs, then MAIC-VAE's with the autotuners off. Each
-    # controller's result must survive the next under its own name, its rows saying they
-    # were chunked; the two runs name their JSON alike, so each must land in its own
-    # folder, with the remat pass off in both and the autotune flag only in the second's
-    import json
-    import tarfile
-
-    out = _run_gpu_suite(tmp_path, "limit",
-                         LIMIT_GP_SPEC="aic:300:sweep:4:10:8 plant-step:300:sweep:4:10:2",
-                         LIMIT_VAE_SPEC="plant-step:300:sweep:4:3:4")  # fmt: skip
-    with tarfile.open(out / "gp" / "results-chunk.tgz") as tar:
-        aic = json.load(tar.extractfile("./closed_loop_chunk_aic-cpu.json"))
-        plant = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
-    with tarfile.open(out / "vae" / "results-chunk.tgz") as tar:
-        second = json.load(tar.extractfile("./closed_loop_chunk_plant_step-cpu.json"))
-    assert [(r["batch"], r["arm_chunk"]) for r in aic["throughput"]] == [(8, 4)]
-    assert [r["batch"] for r in plant["throughput"]] == [2] and not plant["errors"]
-    assert [r["batch"] for r in second["throughput"]] == [4]
-    assert aic["compiler_remat_pass"] is False is second["compiler_remat_pass"]
-    assert "autotune" not in aic.get("xla_flags", "")
-    assert "--xla_gpu_autotune_level=0" in second["xla_flags"]
+    assert chunk_for(10**6, "aic", None) is None
+    assert chunk_for(4096, "aic", 1024) == 1024
+    assert chunk_for(1024, "aic", 1024) is None and chunk_for(4096, "plant-step", 1024) is None
 
 
 def test_the_arm_chunk_benchmark_compares_each_chunk_with_one_vmap(monkeypatch):
     # one vmap first (the reference, ratio 1), then each chunk smaller than the batch;
     # a chunk as large as the batch is not run (it would be the one vmap again)
-    import pytest
-
     from bench import arm_chunk
 
-    monkeypatch.setenv("BENCH_ARM_CHUNKS", "64,16")
-    monkeypatch.setenv("BENCH_STEPS", "5")
-    monkeypatch.setenv("BENCH_REPEATS", "2")
-    for var in ("BENCH_CONTROLLERS", "BENCH_BATCHES", "BENCH_PLANTS", "BENCH_PARTIAL_DIR"):
-        monkeypatch.delenv(var, raising=False)
-    res = arm_chunk.run(quick=True)
+    monkeypatch.delenv("BENCH_PARTIAL_DIR", raising=False)
+    res = arm_chunk.run(quick=True, arm_chunks=[64, 16], steps=5, repeats=2)
     assert not res["errors"]
     assert [(r["batch"], r["arm_chunk"]) for r in res["by_chunk"]] == [(64, None), (64, 16)]
     ref, chunked = res["by_chunk"]
@@ -247,9 +252,6 @@ def test_the_arm_chunk_benchmark_compares_each_chunk_with_one_vmap(monkeypatch):
     # to compare the two programs by: the allocator may reuse them or not)
     assert min(r["minor_page_faults_per_call"] for r in res["by_chunk"]) >= 0
     assert res["fresh_page_fault_us"] > 0
-    monkeypatch.setenv("BENCH_ARM_CHUNKS", "16,0")
-    with pytest.raises(ValueError, match="BENCH_ARM_CHUNKS"):
-        arm_chunk.run(quick=True)
 
 
 def test_the_committed_benchmarks_page_is_what_the_committed_results_render_to(tmp_path):

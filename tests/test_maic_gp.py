@@ -148,3 +148,13 @@ def test_closed_loop_runs_and_reports_ee_error(gp):
     # |g_ee(mu) - FK(q)|: GP error plus the belief's designed lead toward the goal
     assert np.isfinite(rms) and 0.0 < rms < 0.1
     assert not bool(res.flags["diverged"][0]) and int(res.flags["n_bad_torque"][0]) == 0
+
+
+def test_controller_factory_takes_the_gp_and_the_ablation_preset(gp):
+    ctrl = maic_gp.controller(preset="ablated", gp=gp, k_a=100.0)
+    assert ctrl.name == "maic-gp-ablated" and ctrl.senses == ("ee",)
+    p = ctrl.default_params()
+    assert p.gp is gp and float(p.use_ee) == 0.0 and float(p.k_a) == 100.0
+    assert maic_gp.controller() is controllers.get("maic-gp")
+    with pytest.raises(ValueError, match="maic-gp: unknown preset 'nope'; choose from maic-code"):
+        maic_gp.controller(preset="nope")

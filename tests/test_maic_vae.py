@@ -234,3 +234,15 @@ def test_image_strip_pairs_camera_frames_with_decoded_beliefs(model, tmp_path):
     assert observed.shape == (3, 128, 128) and predicted.shape == (3, S, S)
     path = plots.image_strip_figure(t, observed, predicted, "test", tmp_path / "strip.png")
     assert path.stat().st_size > 1000
+
+
+def test_controller_factory_takes_the_model_and_the_ablation_preset(model):
+    ctrl = mv.controller(model=model, k_a=100.0)
+    p = ctrl.default_params()
+    assert ctrl.name == "maic-vae" and ctrl.senses == ("image",)
+    assert p.model is model and p.k_a == 100.0 and p.use_image == 1.0
+    abl = mv.controller(preset="ablated", model=model)
+    assert abl.name == "maic-vae-ablated" and abl.senses == ()
+    assert abl.default_params().use_image == 0.0
+    with pytest.raises(ValueError, match="maic-vae: unknown parameters"):
+        mv.controller(k_nope=1.0)

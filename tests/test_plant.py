@@ -1,5 +1,6 @@
 """The bundled model and the FCI-like plant: kinematics, MJX vs C MuJoCo, torque interface."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from maic_jax import kinematics, panda
 from maic_jax import plant as P
@@ -107,22 +109,23 @@ def _run_plant(plant, dist, taus, q0=panda.HOME):
 
 def test_torque_interface_clips_rate_limits_and_rejects_nan(vanilla_plant):
     dist = P.no_disturbance(dtype=jnp.float64)
-    taus = np.zeros((300, 7))
-    taus[:150] = 1000.0  # far over the limits
-    taus[150:155] = np.nan
+    taus = np.zeros((120, 7))
+    taus[:40] = 1000.0  # far over the limits (short enough to stay inside the joint ranges)
+    taus[40:45] = np.nan
     final, (applied, _) = _run_plant(vanilla_plant, dist, taus)
+    assert not bool(final.over_limit)  # a stopped arm's torque is cut, not rate-limited
     applied = np.asarray(applied)
     steps = np.diff(np.vstack([np.zeros(7), applied]), axis=0)
     assert np.abs(steps).max() <= 1000.0 * 1e-3 + 1e-9  # 1000 Nm/s at 1 kHz
     assert np.all(np.abs(applied) <= panda.TAU_MAX + 1e-9)
-    np.testing.assert_allclose(applied[149, 4:], panda.TAU_MAX[4:])  # wrist saturated
+    np.testing.assert_allclose(applied[39, 4:], panda.TAU_MAX[4:])  # wrist saturated
     assert np.all(np.isfinite(applied))
     assert int(final.n_bad_torque) == 5
     # after NaN commands the torque ramps towards zero, never jumps
-    assert np.all(np.abs(applied[150] - applied[149]) <= 1.0 + 1e-9)
+    assert np.all(np.abs(applied[40] - applied[39]) <= 1.0 + 1e-9)
 
 
-def test_failed_arm_is_held_at_rest_only_when_asked(vanilla_plant):
+def test_failed_arm_is_held_at_rest(vanilla_plant):
     plant, model = vanilla_plant, vanilla_plant.model
     dtype = model.opt.timestep.dtype
     dist = P.no_disturbance(dtype=dtype)
@@ -132,44 +135,53 @@ def test_failed_arm_is_held_at_rest_only_when_asked(vanilla_plant):
     st = st.replace(
         over_limit=jnp.asarray(True), data=st.data.replace(qvel=jnp.ones(plant.nv, dtype))
     )
-    held = jax.jit(lambda s, u: P.step(plant, model, dist, s, u, stop_failed=True))
+    step = jax.jit(lambda s, u: P.step(plant, model, dist, s, u))
     tau = jnp.full((7,), 5.0, dtype)
-    s1 = held(st, tau)
-    s2 = held(s1, tau)
+    s1 = step(st, tau)
+    s2 = step(s1, tau)
     q1 = np.asarray(s1.data.qpos[:7])
     assert q1[6] == pytest.approx(panda.Q_MAX[6] - P.STOP_MARGIN)  # just inside its range
     np.testing.assert_array_equal(q1[:6], q0[:6])
     assert np.all(np.asarray(s1.data.qvel) == 0) and np.all(np.asarray(s1.tau) == 0)
     np.testing.assert_array_equal(np.asarray(s2.data.qpos), np.asarray(s1.data.qpos))
     assert bool(s2.over_limit) and not bool(s2.diverged)  # the flag stays, no divergence
-    # by default the flagged arm is simulated on: it moves and its torque ramps up
-    free = jax.jit(lambda s, u: P.step(plant, model, dist, s, u))(st, tau)
-    assert np.abs(np.asarray(free.data.qpos[:7]) - q0).max() > 1e-4
-    assert np.all(np.asarray(free.tau) > 0)
+    # an arm that has not failed moves under the same command
+    st_ok = st.replace(over_limit=jnp.asarray(False))
+    st_ok = st_ok.replace(data=st_ok.data.replace(qpos=st_ok.data.qpos.at[6].set(0.0)))
+    moved = step(st_ok, tau)
+    assert np.abs(np.asarray(moved.data.qpos[:7] - st_ok.data.qpos[:7])).max() > 1e-4
+    assert np.all(np.asarray(moved.tau) > 0)
 
 
-def test_without_the_limit_constraint_only_an_arm_past_its_range_moves_differently(
-    vanilla_plant,
-):
-    free = S.build_plant(S.get("vanilla"), limit_constraint=False)
-    assert vanilla_plant.limit_constraint and not free.limit_constraint
-    assert vanilla_plant.mj_model.jnt_limited.all()  # the caller's model is not changed
+def test_the_plant_has_no_arm_limit_rows_and_stops_an_arm_past_its_range(vanilla_plant):
+    # reference: the same plant with the arm's limit rows put back (MuJoCo's soft limit)
+    limited_mj = panda.mj_model()
+    assert limited_mj.jnt_limited[:7].all()
+    assert not vanilla_plant.mj_model.jnt_limited[:7].any()
+    limited = dataclasses.replace(
+        vanilla_plant, mj_model=limited_mj, model=mjx.put_model(limited_mj)
+    )
     taus = np.zeros((1500, 7))
     taus[:, 6] = 2.0  # drives joint 7 into its upper limit
     dist = P.no_disturbance(dtype=jnp.float64)
-    _, (_, q_lim) = _run_plant(vanilla_plant, dist, taus)
-    s_free, (_, q_free) = _run_plant(free, dist, taus)
-    q_lim, q_free = np.asarray(q_lim)[:, 6], np.asarray(q_free)[:, 6]
+    _, (_, q_lim) = _run_plant(limited, dist, taus)
+    s_ours, (_, q_ours) = _run_plant(vanilla_plant, dist, taus)
+    q_lim, q_ours = np.asarray(q_lim)[:, 6], np.asarray(q_ours)[:, 6]
     inside = np.flatnonzero(q_lim < panda.Q_MAX[6])  # ticks before the limit is reached
     assert 100 < len(inside) < len(taus)
-    np.testing.assert_array_equal(q_free[inside], q_lim[inside])  # same physics inside
-    # the limit pushes the arm back into its range (after an overshoot that flags it);
-    # without it the joint runs on past its range
+    np.testing.assert_array_equal(q_ours[inside], q_lim[inside])  # same physics inside
+    # the soft limit pushes the arm back into its range; ours stops it (a reflex): it is
+    # flagged once past the tolerance and held just inside its range from then on
     assert abs(q_lim[-1] - panda.Q_MAX[6]) < P.LIMIT_TOLERANCE
-    assert q_free[-1] > panda.Q_MAX[6] + 0.2 and bool(s_free.over_limit)
+    assert bool(s_ours.over_limit) and not bool(s_ours.diverged)
+    assert q_ours.max() < panda.Q_MAX[6] + P.LIMIT_TOLERANCE + 0.01  # at most a tick past
+    assert q_ours[-1] == pytest.approx(panda.Q_MAX[6] - P.STOP_MARGIN)
     # a payload's own limits (the water's travel in the bottle) stay constraints
-    bottle = S.build_plant(S.get("inertial"), limit_constraint=False)
+    bottle = S.build_plant(S.get("inertial"))
     assert not bottle.mj_model.jnt_limited[:7].any() and bottle.mj_model.jnt_limited[7:].all()
+    # the plant has one form: the old switch fails with a message that says so
+    with pytest.raises(TypeError, match="one form"):
+        S.build_plant(S.get("vanilla"), limit_constraint=True)
 
 
 def test_gravity_is_compensated_from_the_nominal_model(vanilla_plant):

@@ -242,6 +242,19 @@ def test_script_bad_input_exits_with_one_line():
     assert time.time() - t0 < 120
 
 
+def test_public_names_resolve():
+    """Every public name is ``maic_jax.sweep.NAME``; a name that lives elsewhere says where."""
+    for name in sweep.__all__:
+        assert getattr(sweep, name) is not None, name
+    from maic_jax.controllers import online_precision
+
+    assert sweep.online_precisions is online_precision.online_precisions
+    with pytest.raises(AttributeError, match="sweeps/_script.py"):
+        sweep.run_script  # noqa: B018
+    with pytest.raises(AttributeError, match="no attribute 'bogus'"):
+        sweep.bogus  # noqa: B018
+
+
 def test_params_file_roundtrip(tmp_path):
     from maic_jax.controllers import aic
 
@@ -344,10 +357,11 @@ def test_the_model_passed_equals_the_model_folded_in(unsharded, tmp_path, monkey
     # a GPU's default (attempt 21): the plant's model replicated on the mesh and passed to
     # the rollout instead of folded into it; the same trials to rounding
     from maic_jax import rollout
+    from maic_jax.sweep import batch
 
     monkeypatch.setattr(rollout, "fold_model_default", lambda: False)
     pb = sweep.make_problem("aic", "vanilla", quick=True, duration_s=DURATION, seed=0)
-    assert sweep._plant_model(pb, sweep.device_mesh()) is not None  # the path under test
+    assert batch._plant_model(pb, sweep.device_mesh()) is not None  # the path under test
     table = rollout_sweep(str(tmp_path / "passed.csv"))
     ref = unsharded[1]
     assert list(table) == list(ref)

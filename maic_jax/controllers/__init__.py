@@ -1,60 +1,80 @@
-"""Controller registry: name -> :class:`~maic_jax.types.Controller`.
+"""Controller registry: name -> factory of a :class:`~maic_jax.types.Controller`.
 
-Every controller module exposes ``default_params()``, ``init``, ``step`` and optionally
-``readout``, ``validate_params`` and ``SENSES``. A registry entry names the module and the
-params factory, so a variant (e.g. an ablation) is a preset, not a copy.
+Every controller module exports ``controller(preset=DEFAULT_PRESET, **overrides) ->
+Controller``, which carries all a rollout, sweep or wrapper needs (params factory,
+validation, senses, slow rate, readout, free-energy model). A registry entry is a
+zero-argument factory, so a variant (e.g. an ablation) is a preset, not a copy::
+
+    register("aic-fast", functools.partial(aic.controller, k_a=2000.0))
+    ctrl = get("aic-fast")
+
+Factories return one object per request, so ``get("aic") == get("aic")`` and runners
+compiled for a Controller are reused. ``get(name).name == name``.
 """
 
 from __future__ import annotations
 
-import importlib
+import functools
+from collections.abc import Callable
 
-from maic_jax.types import Controller, no_readout
+from maic_jax.controllers import aic, impedance, maic_gp, maic_vae, mpc, uaic
+from maic_jax.types import Controller
 
-#: name -> (module, params factory)
-REGISTRY: dict[str, tuple[str, str]] = {
-    "ic": ("maic_jax.controllers.impedance", "default_params"),
-    "aic": ("maic_jax.controllers.aic", "default_params"),
-    "uaic": ("maic_jax.controllers.uaic", "default_params"),
-    "maic-gp": ("maic_jax.controllers.maic_gp", "default_params"),
-    "maic-gp-ablated": ("maic_jax.controllers.maic_gp", "ablated_params"),
-    "maic-vae": ("maic_jax.controllers.maic_vae", "default_params"),
-    "maic-vae-ablated": ("maic_jax.controllers.maic_vae", "ablated_params"),
-    "mpc": ("maic_jax.controllers.mpc", "default_params"),
+#: name -> zero-argument factory returning the Controller
+REGISTRY: dict[str, Callable[[], Controller]] = {
+    "ic": impedance.controller,
+    "aic": aic.controller,
+    "uaic": uaic.controller,
+    "maic-gp": maic_gp.controller,
+    "maic-gp-ablated": functools.partial(maic_gp.controller, preset="ablated"),
+    "maic-vae": maic_vae.controller,
+    "maic-vae-ablated": functools.partial(maic_vae.controller, preset="ablated"),
+    "mpc": mpc.controller,
 }
 
 
-def register(name: str, module: str, params_factory: str = "default_params") -> None:
-    """Add a controller to the registry (used by later modules and by users)."""
-    REGISTRY[name] = (module, params_factory)
+def register(name: str, factory: Callable[[], Controller], *args: object) -> None:
+    """Add (or replace) a controller.
+
+    Args:
+        name: the registered name.
+        factory: called with no arguments, returns the Controller, e.g.
+            ``functools.partial(aic.controller, preset="maic")``. It should return the same
+            object on every call (the modules' ``controller`` factories do) so that
+            compiled runners are reused.
+
+    Raises:
+        TypeError: ``factory`` is not callable (e.g. the former ``register(name,
+            "module.path", "params_factory")`` form).
+    """
+    if args or isinstance(factory, str) or not callable(factory):
+        raise TypeError(
+            "register(name, factory): factory is a zero-argument callable returning a "
+            "Controller, e.g. register('aic-maic', functools.partial(aic.controller, "
+            "preset='maic')); the register(name, module, params_factory) form is gone"
+        )
+    REGISTRY[name] = factory
 
 
-def names(available_only: bool = True) -> list[str]:
-    """Registered names (by default only those whose module is present)."""
-    import importlib.util
-
-    if not available_only:
-        return list(REGISTRY)
-    return [n for n, (mod, _) in REGISTRY.items() if importlib.util.find_spec(mod) is not None]
+def names() -> list[str]:
+    """The registered names."""
+    return list(REGISTRY)
 
 
 def get(name: str) -> Controller:
-    """The controller registered under ``name``."""
+    """The controller registered under ``name``.
+
+    Raises:
+        ValueError: ``name`` is not registered (the message lists the choices).
+    """
     if name not in REGISTRY:
         raise ValueError(f"unknown controller {name!r}; choose from {', '.join(REGISTRY)}")
-    module_name, factory = REGISTRY[name]
-    mod = importlib.import_module(module_name)
-    return Controller(
-        name=name,
-        default_params=getattr(mod, factory),
-        init=mod.init,
-        step=mod.step,
-        readout=getattr(mod, "readout", no_readout),
-        # a preset may drop a sense (an ablation needs no camera): SENSES_BY_FACTORY
-        senses=tuple(
-            getattr(mod, "SENSES_BY_FACTORY", {}).get(factory, getattr(mod, "SENSES", ()))
-        ),
-        validate=getattr(mod, "validate_params", None),
-        slow_every=int(getattr(mod, "SLOW_EVERY", 0)),
-        slow_step=getattr(mod, "slow_step", None),
-    )
+    ctrl = REGISTRY[name]()
+    if not isinstance(ctrl, Controller):
+        raise TypeError(f"the factory registered as {name!r} returned {type(ctrl).__name__}")
+    # a factory registered under a new name (a user's preset) answers to that name; equal
+    # fields make equal Controllers, so this stays a stable cache key
+    return ctrl if ctrl.name == name else ctrl._replace(name=name)
+
+
+__all__ = ["REGISTRY", "Controller", "get", "names", "register"]

@@ -24,7 +24,8 @@ Bad readings. A tick whose reading (or whose update) is not finite holds the las
 belief and torque, and counts the tick in ``State.n_bad``; the returned torque is always
 finite and within ``panda.TAU_MAX``.
 
-Presets (:data:`PRESETS`, variances, not precisions):
+Presets (:data:`PRESETS`, variances, not precisions; :func:`controller` builds the
+Controller of one, with fields overridden):
 
 - ``"pezzato"`` (default): Pezzato et al.'s published real-robot values, var_q 1, var_dq 1,
   var_mu 5, var_dmu 10, k_mu 11.67, k_a 200 (1 kHz, on top of the robot's gravity
@@ -58,12 +59,12 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from maic_jax import free_energy as fe
 from maic_jax import panda
-from maic_jax.types import Goal, Obs
+from maic_jax.controllers.validation import JOINT_SHAPES, PresetFactory, check_fields, from_preset
+from maic_jax.types import Controller, Goal, Obs
 
 SENSES: tuple[str, ...] = ()
 
@@ -106,40 +107,15 @@ PRESETS: dict[str, dict[str, float]] = {
 DEFAULT_PRESET = "pezzato"
 
 
-def check_fields(
-    controller: str, params: NamedTuple, positive: tuple[str, ...], nonnegative=()
-) -> None:
-    """Raise ValueError unless every field is finite, of shape () or (7,), and in range."""
-    for name in params._fields:
-        v = np.asarray(getattr(params, name), dtype=float)
-        if v.shape not in ((), (panda.N_JOINTS,)):
-            raise ValueError(
-                f"{controller}: parameter {name} must be a scalar or a (7,) vector, "
-                f"got shape {v.shape}"
-            )
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"{controller}: parameter {name} must be finite, got {v}")
-        if name in positive and np.any(v <= 0):
-            raise ValueError(f"{controller}: parameter {name} must be > 0, got {v}")
-        if name in nonnegative and np.any(v < 0):
-            raise ValueError(f"{controller}: parameter {name} must be >= 0, got {v}")
-
-
 def validate_params(p: Params) -> Params:
     """Reject non-finite parameters, variances <= 0 and non-positive rates or step."""
-    check_fields("aic", p, positive=Params._fields)
+    check_fields("aic", p, positive=Params._fields, shapes=JOINT_SHAPES)
     return p
 
 
 def make_params(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Params:
     """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated."""
-    if preset not in PRESETS:
-        raise ValueError(f"aic: unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
-    unknown = set(overrides) - set(Params._fields)
-    if unknown:
-        raise ValueError(f"aic: unknown parameters {sorted(unknown)}; fields: {Params._fields}")
-    values = {**PRESETS[preset], **overrides}
-    return validate_params(Params(**{k: jnp.asarray(v) for k, v in values.items()}))
+    return validate_params(from_preset("aic", Params, PRESETS, preset, overrides))
 
 
 def default_params() -> Params:
@@ -158,6 +134,13 @@ def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]
         lambda mu, goal: goal.q - mu, (params.var_mu, params.var_dmu), rate=k
     )
     return modalities, priors
+
+
+def free_energy_model(params: Params, state: State) -> fe.Terms:
+    """:func:`model` in the protocol of ``Controller.free_energy_model`` (the AIC's terms do
+    not depend on the state)."""
+    del state
+    return model(params)
 
 
 def init(params: Params, obs: Obs) -> State:
@@ -209,3 +192,14 @@ def flow_step(params, state: State, x: dict, goal: Goal, modalities, priors, goo
 def readout(params: Params, state: State, obs: Obs) -> dict[str, Array]:
     del params, obs
     return {"mu_q": state.mu[0]}
+
+
+_TEMPLATE = Controller("aic", default_params, init, step, readout, SENSES, validate_params)
+_TEMPLATE = _TEMPLATE._replace(free_energy_model=free_energy_model)
+_FACTORY = PresetFactory(_TEMPLATE, PRESETS, Params._fields, make_params, DEFAULT_PRESET)
+
+
+def controller(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Controller:
+    """The AIC (``aic``) at a preset of :data:`PRESETS`, fields overridden
+    (:class:`~maic_jax.controllers.validation.PresetFactory`)."""
+    return _FACTORY(preset, **overrides)

@@ -13,6 +13,9 @@ same: ``q_ref`` follows the goal through a critically damped second-order filter
 natural frequency ``ref_omega`` (rad/s), so the reference arrives without overshoot in
 about ``5 / ref_omega`` s. ``ref_omega = inf`` is not allowed; a very large value gives
 the raw step.
+
+One preset, ``"franka"`` (:data:`PRESETS`): the franka_ros gains, ref_omega 4 rad/s, dt 1 ms;
+:func:`controller` builds the Controller with fields overridden.
 """
 
 from __future__ import annotations
@@ -20,11 +23,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
-import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from maic_jax import dynamics
-from maic_jax.types import Goal, Obs
+from maic_jax.controllers.validation import PresetFactory, check_fields, from_preset
+from maic_jax.types import Controller, Goal, Obs
 
 SENSES: tuple[str, ...] = ()
 
@@ -44,25 +47,25 @@ class State(NamedTuple):
     dq_ref: Float[Array, "7"]
 
 
+PRESETS: dict[str, dict] = {
+    "franka": dict(K=FRANKA_K, D=FRANKA_D, ref_omega=4.0, dt=0.001),
+}
+DEFAULT_PRESET = "franka"
+
+
+def make_params(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Params:
+    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated."""
+    return validate_params(from_preset("ic", Params, PRESETS, preset, overrides))
+
+
 def default_params() -> Params:
-    return validate_params(
-        Params(
-            K=jnp.asarray(FRANKA_K),
-            D=jnp.asarray(FRANKA_D),
-            ref_omega=jnp.asarray(4.0),
-            dt=jnp.asarray(0.001),
-        )
-    )
+    """The franka_ros joint impedance gains (``"franka"``)."""
+    return make_params(DEFAULT_PRESET)
 
 
 def validate_params(p: Params) -> Params:
-    for name in Params._fields:
-        v = np.asarray(getattr(p, name))
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"ic: parameter {name} must be finite, got {v}")
-    for name in ("K", "D", "ref_omega", "dt"):
-        if np.any(np.asarray(getattr(p, name)) <= 0):
-            raise ValueError(f"ic: parameter {name} must be > 0, got {getattr(p, name)}")
+    """Reject non-finite parameters and gains, bandwidth or step <= 0."""
+    check_fields("ic", p, positive=Params._fields)
     return p
 
 
@@ -84,3 +87,13 @@ def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Arr
 def readout(params: Params, state: State, obs: Obs) -> dict:
     del params, obs
     return {"q_ref": state.q_ref}
+
+
+_TEMPLATE = Controller("ic", default_params, init, step, readout, SENSES, validate_params)
+_FACTORY = PresetFactory(_TEMPLATE, PRESETS, Params._fields, make_params, DEFAULT_PRESET)
+
+
+def controller(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Controller:
+    """Joint impedance control (``ic``) at a preset of :data:`PRESETS` (``"franka"``), fields
+    overridden (:class:`~maic_jax.controllers.validation.PresetFactory`)."""
+    return _FACTORY(preset, **overrides)

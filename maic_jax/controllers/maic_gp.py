@@ -31,15 +31,17 @@ The goal. ``Goal(q, ee)``: the rollout fills ``goal.ee`` with the flange positio
 joint goal; the paper's MAIC-GP laws put only the joint goal q_d in the prior (eps_mu), so
 ``goal.ee`` is accepted but does not enter F.
 
-Ablation (``ablated_params``, ``maic-gp-ablated``): ``use_ee = 0`` weights the end-effector
-term out of both flows (its rate and action gain are multiplied by ``use_ee``); everything
-else, the GP in the params included, is the same pytree.
+Ablation (preset ``"ablated"``, ``ablated_params``, registered as ``maic-gp-ablated``):
+``use_ee = 0`` weights the end-effector term out of both flows (its rate and action gain
+are multiplied by ``use_ee``); everything else, the GP in the params included, is the same
+pytree, and the sense stays (the rollout still reads ee, so the two compile alike).
 
 Presets (variances): ``"maic-code"`` (default): the paper's values var_q 3, var_dq 3,
 var_mu 5, var_dmu 5, var_ee 6, k_mu 18.67, k_ee 1.4 with the authors' code's k_a = 900;
 ``"maic"``: the same with the printed k_a = 9 (too slow here to reach the goals: see the
-AIC's note). The paper's k_q 1.5 and k_v 0.2 have no place in the printed MAIC-GP laws and
-are not used.
+AIC's note); ``"ablated"``: ``"maic-code"`` with use_ee 0. :func:`controller` builds the
+Controller of a preset. The paper's k_q 1.5 and k_v 0.2 have no place in the printed
+MAIC-GP laws and are not used.
 
 Bad readings: a tick whose reading or update is not finite holds the last good belief and
 torque and counts it in ``State.n_bad``; the torque is always finite and within TAU_MAX.
@@ -58,8 +60,9 @@ from maic_jax import free_energy as fe
 from maic_jax import panda
 from maic_jax.controllers import aic
 from maic_jax.controllers.aic import all_finite
+from maic_jax.controllers.validation import JOINT_SHAPES, PresetFactory, check_fields, check_preset
 from maic_jax.senses import gp as gp_lib
-from maic_jax.types import Goal, Obs
+from maic_jax.types import Controller, Goal, Obs
 
 SENSES: tuple[str, ...] = ("ee",)
 
@@ -98,6 +101,7 @@ _PAPER = dict(
 PRESETS: dict[str, dict[str, float]] = {
     "maic-code": {**_PAPER, "k_a": 900.0, "use_ee": 1.0},
     "maic": {**_PAPER, "k_a": 9.0, "use_ee": 1.0},
+    "ablated": {**_PAPER, "k_a": 900.0, "use_ee": 0.0},
 }
 DEFAULT_PRESET = "maic-code"
 _SCALARS = tuple(f for f in Params._fields if f != "gp")
@@ -105,20 +109,14 @@ _SCALARS = tuple(f for f in Params._fields if f != "gp")
 
 def validate_params(p: Params) -> Params:
     """Reject non-finite or out-of-range parameters and a malformed GP."""
-    for name in _SCALARS:
-        v = np.asarray(getattr(p, name), dtype=float)
-        shapes = ((), (3,)) if name == "var_ee" else ((), (panda.N_JOINTS,))
-        if v.shape not in shapes:
-            raise ValueError(
-                f"maic-gp: parameter {name} must have shape in {shapes}, got {v.shape}"
-            )
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"maic-gp: parameter {name} must be finite, got {v}")
-        if name == "use_ee":
-            if np.any(v < 0) or np.any(v > 1):
-                raise ValueError(f"maic-gp: use_ee must lie in [0, 1], got {v}")
-        elif np.any(v <= 0):
-            raise ValueError(f"maic-gp: parameter {name} must be > 0, got {v}")
+    check_fields(
+        "maic-gp",
+        p,
+        fields=_SCALARS,
+        positive=tuple(f for f in _SCALARS if f != "use_ee"),
+        within={"use_ee": (0.0, 1.0)},
+        shapes={f: ((), (3,)) if f == "var_ee" else JOINT_SHAPES for f in _SCALARS},
+    )
     gp = p.gp
     if not isinstance(gp, gp_lib.GP):
         raise ValueError(f"maic-gp: params.gp must be a maic_jax.senses.gp.GP, got {type(gp)}")
@@ -138,11 +136,7 @@ def make_params(
 ) -> Params:
     """Params of a named preset with fields overridden; ``gp`` defaults to
     :func:`maic_jax.senses.gp.load_default` (trained GP, else the cached small default)."""
-    if preset not in PRESETS:
-        raise ValueError(f"maic-gp: unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
-    unknown = set(overrides) - set(_SCALARS)
-    if unknown:
-        raise ValueError(f"maic-gp: unknown parameters {sorted(unknown)}; fields: {_SCALARS}")
+    check_preset("maic-gp", preset, PRESETS, overrides, _SCALARS)
     gp = gp_lib.load_default() if gp is None else gp
     values = {**PRESETS[preset], **overrides}
     return validate_params(Params(gp=gp, **{k: jnp.asarray(v) for k, v in values.items()}))
@@ -155,7 +149,7 @@ def default_params() -> Params:
 
 def ablated_params() -> Params:
     """MAIC-GP without the end-effector sense (``use_ee = 0``): the paper's ablation."""
-    return make_params(DEFAULT_PRESET, use_ee=0.0)
+    return make_params("ablated")
 
 
 def g_ee(params: Params, mu: Float[Array, "7"]) -> Float[Array, "3"]:
@@ -189,6 +183,13 @@ def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]
     return modalities, priors
 
 
+def free_energy_model(params: Params, state: State) -> fe.Terms:
+    """:func:`model` in the protocol of ``Controller.free_energy_model`` (no state
+    dependence)."""
+    del state
+    return model(params)
+
+
 #: mu = q, mu' = dq, mu'' = 0, tau = 0: the AIC's initial belief.
 init = aic.init
 
@@ -213,3 +214,16 @@ def readout(params: Params, state: State, obs: Obs) -> dict[str, Array]:
     """Joint belief and the predicted end-effector position g_ee(mu)."""
     del obs
     return {"mu_q": state.mu[0], "ee": g_ee(params, state.mu[0])}
+
+
+_TEMPLATE = Controller("maic-gp", default_params, init, step, readout, SENSES, validate_params)
+_TEMPLATE = _TEMPLATE._replace(free_energy_model=free_energy_model)
+_FACTORY = PresetFactory(_TEMPLATE, PRESETS, Params._fields, make_params, DEFAULT_PRESET)
+_FACTORY.add_variant("ablated", ablated_params, name="maic-gp-ablated")
+
+
+def controller(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Controller:
+    """MAIC-GP (``maic-gp``; ``maic-gp-ablated`` for the preset ``"ablated"``), fields
+    overridden; ``gp`` replaces the default GP (:func:`maic_jax.senses.gp.load_default`, read
+    when params are made). See :class:`~maic_jax.controllers.validation.PresetFactory`."""
+    return _FACTORY(preset, **overrides)

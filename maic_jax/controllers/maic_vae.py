@@ -38,8 +38,13 @@ Multi-rate (camera rate). The image terms need the 128x128 decoder and its VJP; 
 ``-gamma k_v grad_z F_image`` (at the frame's z). The 1 kHz :func:`step` adds the held
 drive to its own joint-space flow: the proprioceptive loop never waits for vision.
 
-Ablation (``ablated_params``): ``use_image = 0`` removes the image and goal-image terms (the
-slow step then skips the decoder); everything else is equal.
+Presets (:data:`PRESETS`, :func:`controller`): ``"paper"`` (default, :func:`make_params`'s
+values) and ``"ablated"`` (``ablated_params``, registered as ``maic-vae-ablated``):
+``use_image = 0`` removes the image and goal-image terms, and the Controller has no
+camera sense (the slow step then skips the decoder); everything else is equal.
+
+No ``free_energy_model``: the belief is a latent plus joint-space higher orders, not one
+``state.mu`` array, and the image terms are evaluated at the camera rate only.
 
 Bad readings: a tick whose reading or update is not finite holds the last good belief and
 torque and counts it in ``State.n_bad``; the torque is always finite and within TAU_MAX.
@@ -50,7 +55,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -59,12 +64,11 @@ from jaxtyping import Array, ArrayLike, Float
 
 from maic_jax import free_energy as fe
 from maic_jax import panda
+from maic_jax.controllers.validation import PresetFactory, check_fields, check_preset
 from maic_jax.senses import mvae
-from maic_jax.types import Goal, Obs
+from maic_jax.types import Controller, Goal, Obs
 
 SENSES: tuple[str, ...] = ("image",)
-#: Senses per params factory, for a registry that reads it (the ablation needs no camera).
-SENSES_BY_FACTORY: dict[str, tuple[str, ...]] = {"ablated_params": ()}
 #: Camera rate: ticks between camera frames / visual updates (20 ticks = 50 Hz at 1 kHz).
 #: Must divide 10 or be a multiple of 10 (the rollout's log period).
 SLOW_EVERY: int = 20
@@ -204,34 +208,58 @@ def make_params(model: mvae.Model, **overrides) -> Params:
     return validate_params(p)
 
 
+#: Preset -> fields over :func:`make_params`'s values; "ablated" has no camera sense.
+PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "ablated": {"use_image": 0.0}}
+DEFAULT_PRESET = "paper"
+_NUMERIC = tuple(f for f in Params._fields if f != "model")
+
+
 def checkpoint_path() -> Path:
     return Path(os.environ.get("MAIC_JAX_MVAE", DEFAULT_CHECKPOINT))
 
 
+def preset_params(
+    preset: str = DEFAULT_PRESET, model: mvae.Model | None = None, **overrides: ArrayLike
+) -> Params:
+    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated.
+
+    Args:
+        preset: a key of :data:`PRESETS`.
+        model: the MVAE (default: the trained one at :func:`checkpoint_path`).
+        **overrides: parameter fields replacing the preset's values.
+
+    Returns:
+        ``make_params(model, **PRESETS[preset], **overrides)``.
+    """
+    check_preset("maic-vae", preset, PRESETS, overrides, _NUMERIC)
+    model = mvae.load_model(checkpoint_path()) if model is None else model
+    return make_params(model, **{**PRESETS[preset], **overrides})
+
+
 def default_params() -> Params:
     """MAIC-VAE with the trained MVAE at :func:`checkpoint_path`."""
-    return make_params(mvae.load_model(checkpoint_path()))
+    return preset_params(DEFAULT_PRESET)
 
 
 def ablated_params() -> Params:
     """MAIC-VAE without the image sense (the paper's ablation)."""
-    return default_params()._replace(use_image=0.0)
+    return preset_params("ablated")
 
 
 def validate_params(p: Params) -> Params:
+    """Reject a non-MVAE model, non-finite values, variances/rates/step/gain <= 0 and a
+    use_image other than 0 or 1."""
     if not isinstance(p.model, mvae.Model):
         raise ValueError("maic-vae: params.model must be a maic_jax.senses.mvae.Model")
-    for name in Params._fields:
-        if name == "model":
-            continue
-        v = np.asarray(getattr(p, name), dtype=float)
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"maic-vae: parameter {name} must be finite, got {v}")
-        if name.startswith(("var_", "k_")) or name in ("dt", "latent_gain"):
-            if np.any(v <= 0):
-                raise ValueError(f"maic-vae: parameter {name} must be > 0, got {v}")
-    if np.any((np.asarray(p.use_image) != 0) & (np.asarray(p.use_image) != 1)):
-        raise ValueError(f"maic-vae: use_image must be 0 or 1, got {p.use_image}")
+    check_fields(
+        "maic-vae",
+        p,
+        fields=_NUMERIC,
+        positive=tuple(
+            f for f in _NUMERIC if f.startswith(("var_", "k_")) or f in ("dt", "latent_gain")
+        ),
+        choices={"use_image": (0.0, 1.0)},
+    )
     return p
 
 
@@ -423,3 +451,18 @@ def readout(params: Params, state: State, obs: Obs) -> dict:
     if obs.image is not None:
         out["image_err"] = state.image_err
     return out
+
+
+_TEMPLATE = Controller("maic-vae", default_params, init, step, readout, SENSES, validate_params)
+_TEMPLATE = _TEMPLATE._replace(slow_every=SLOW_EVERY, slow_step=slow_step)
+_FACTORY = PresetFactory(_TEMPLATE, PRESETS, Params._fields, preset_params, DEFAULT_PRESET)
+# the ablation has no camera sense: it needs no images
+_FACTORY.add_variant("ablated", ablated_params, name="maic-vae-ablated", senses=())
+
+
+def controller(preset: str = DEFAULT_PRESET, **overrides: Any) -> Controller:
+    """MAIC-VAE (``maic-vae``; ``maic-vae-ablated``, with no camera sense, for the preset
+    ``"ablated"``), fields overridden; ``model`` replaces the trained MVAE (loaded from
+    :func:`checkpoint_path` when params are made). See
+    :class:`~maic_jax.controllers.validation.PresetFactory`."""
+    return _FACTORY(preset, **overrides)

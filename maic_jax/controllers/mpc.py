@@ -61,13 +61,17 @@ disturbance model, so any torque its model does not predict leaves an offset):
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 from jaxtyping import Array, Float
 
 from maic_jax import dynamics, mpc_solver, panda
-from maic_jax.types import Goal, Obs
+from maic_jax.controllers.validation import PresetFactory, check_fields, check_preset
+from maic_jax.types import Controller, Goal, Obs
 
 SENSES: tuple[str, ...] = ()
 #: Replanning period in 1 ms control ticks (10 Hz), the rollout's slow-step period.
@@ -119,44 +123,54 @@ class State:
     n_plans: Array
 
 
+#: One preset, the paper's (appendix table); the solver settings are Params' defaults.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": dict(
+        w_goal=W_GOAL,
+        w_a=W_A,
+        q_min=panda.Q_MIN,
+        q_max=panda.Q_MAX,
+        dq_max=panda.DQ_MAX,
+        tau_max=panda.TAU_MAX,
+        w_bound=1e5,
+        h=SLOW_EVERY * 0.001,
+        stall_tol=1e-4,
+    ),
+}
+DEFAULT_PRESET = "paper"
+#: Every field an override may name: the arrays and the static solver settings.
+FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(Params))
+_STATIC = ("horizon", "n_iter", "n_qp", "alphas")
+
+
+def make_params(preset: str = DEFAULT_PRESET, **overrides: Any) -> Params:
+    """Params of a named preset (see :data:`PRESETS`) with fields overridden (arrays or the
+    static solver settings); validated."""
+    check_preset("mpc", preset, PRESETS, overrides, FIELDS)
+    values = {**PRESETS[preset], **overrides}
+    return validate_params(
+        Params(**{k: v if k in _STATIC else jnp.asarray(v) for k, v in values.items()})
+    )
+
+
 def default_params() -> Params:
     """The paper's MPC (appendix table): N = 20, 0.1 s, W_goal = 400 I, W_a as published."""
-    return validate_params(
-        Params(
-            w_goal=jnp.asarray(W_GOAL),
-            w_a=jnp.asarray(W_A),
-            q_min=jnp.asarray(panda.Q_MIN),
-            q_max=jnp.asarray(panda.Q_MAX),
-            dq_max=jnp.asarray(panda.DQ_MAX),
-            tau_max=jnp.asarray(panda.TAU_MAX),
-            w_bound=jnp.asarray(1e5),
-            h=jnp.asarray(SLOW_EVERY * 0.001),
-            stall_tol=jnp.asarray(1e-4),
-        )
-    )
+    return make_params(DEFAULT_PRESET)
 
 
 def validate_params(p: Params) -> Params:
     """Raise ValueError on nonsense weights, bounds or solver settings; return p."""
-    for name in ("w_goal", "w_a", "q_min", "q_max", "dq_max", "tau_max", "w_bound", "h"):
-        v = np.asarray(getattr(p, name))
-        if not np.all(np.isfinite(v)):
-            raise ValueError(f"mpc: parameter {name} must be finite, got {v}")
-    for name in ("w_goal", "w_a", "q_min", "q_max", "dq_max", "tau_max"):
-        if np.shape(getattr(p, name))[-1:] != (7,):
-            raise ValueError(f"mpc: parameter {name} must have 7 entries per joint")
-    if np.any(np.asarray(p.w_goal) < 0):
-        raise ValueError(f"mpc: W_goal must be >= 0, got {p.w_goal}")
-    if np.any(np.asarray(p.w_a) <= 0):
-        raise ValueError(f"mpc: W_a must be > 0 (it makes the problem well posed), got {p.w_a}")
+    per_joint = ("w_goal", "w_a", "q_min", "q_max", "dq_max", "tau_max")
+    check_fields(
+        "mpc",
+        p,
+        positive=("w_a", "dq_max", "h", "stall_tol"),
+        nonnegative=("w_goal", "tau_max", "w_bound"),
+        # 7 entries per joint; leading axes are allowed (stacked params)
+        shapes={name: ((..., panda.N_JOINTS),) for name in per_joint},
+    )
     if np.any(np.asarray(p.q_min) > np.asarray(p.q_max)):
         raise ValueError(f"mpc: infeasible joint bounds, q_min {p.q_min} > q_max {p.q_max}")
-    if np.any(np.asarray(p.dq_max) <= 0) or np.any(np.asarray(p.tau_max) < 0):
-        raise ValueError("mpc: dq_max must be > 0 and tau_max >= 0")
-    if np.any(np.asarray(p.w_bound) < 0) or np.any(np.asarray(p.h) <= 0):
-        raise ValueError("mpc: w_bound must be >= 0 and h > 0")
-    if not (np.all(np.isfinite(np.asarray(p.stall_tol))) and np.all(np.asarray(p.stall_tol) > 0)):
-        raise ValueError(f"mpc: stall_tol must be > 0, got {p.stall_tol}")
     if p.horizon < 1 or p.n_iter < 1 or p.n_qp < 0 or not p.alphas:
         raise ValueError("mpc: horizon and n_iter must be >= 1, n_qp >= 0, alphas non-empty")
     if any(not (0 < a <= 1) for a in p.alphas):
@@ -286,3 +300,14 @@ def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Arr
 def readout(params: Params, state: State, obs: Obs) -> dict:
     del params, obs
     return {"solver_fail": state.n_fail, "plan_cost": state.cost}
+
+
+_TEMPLATE = Controller("mpc", default_params, init, step, readout, SENSES, validate_params)
+_TEMPLATE = _TEMPLATE._replace(slow_every=SLOW_EVERY, slow_step=slow_step)
+_FACTORY = PresetFactory(_TEMPLATE, PRESETS, FIELDS, make_params, DEFAULT_PRESET)
+
+
+def controller(preset: str = DEFAULT_PRESET, **overrides: Any) -> Controller:
+    """The MPC (``mpc``) at the preset ``"paper"``, fields (arrays or static solver
+    settings) overridden (:class:`~maic_jax.controllers.validation.PresetFactory`)."""
+    return _FACTORY(preset, **overrides)

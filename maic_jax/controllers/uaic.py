@@ -22,7 +22,7 @@ tests check it against the published hand-written update. The torque is clipped 
 ``panda.TAU_MAX``; a tick whose reading (or update) is not finite holds the last good
 belief, integral and torque and counts the tick in ``State.n_bad``.
 
-Presets (:data:`PRESETS`; facts.md):
+Presets (:data:`PRESETS`; facts.md; :func:`controller` builds the Controller of one):
 
 - ``"baioumy"``: Kp 45, Kd 15, Ki 1e-4; var_q 1, var_dq 1, var_mu 5, var_dmu 10,
   k_mu 11.67; the last joint's Kp, Kd scaled by 0.3 (our reading of "last joint x0.3");
@@ -51,8 +51,9 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from maic_jax import free_energy as fe
 from maic_jax import panda
-from maic_jax.controllers.aic import all_finite, check_fields
-from maic_jax.types import Goal, Obs
+from maic_jax.controllers.aic import all_finite, readout
+from maic_jax.controllers.validation import JOINT_SHAPES, PresetFactory, check_fields, from_preset
+from maic_jax.types import Controller, Goal, Obs
 
 SENSES: tuple[str, ...] = ()
 
@@ -115,19 +116,14 @@ def validate_params(p: Params) -> Params:
         p,
         positive=("var_q", "var_dq", "var_mu", "var_dmu", "k_mu", "dt"),
         nonnegative=("kp", "kd", "ki", "max_i"),
+        shapes=JOINT_SHAPES,
     )
     return p
 
 
 def make_params(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Params:
     """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated."""
-    if preset not in PRESETS:
-        raise ValueError(f"uaic: unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
-    unknown = set(overrides) - set(Params._fields)
-    if unknown:
-        raise ValueError(f"uaic: unknown parameters {sorted(unknown)}; fields: {Params._fields}")
-    values = {**PRESETS[preset], **overrides}
-    return validate_params(Params(**{k: jnp.asarray(v) for k, v in values.items()}))
+    return validate_params(from_preset("uaic", Params, PRESETS, preset, overrides))
 
 
 def default_params() -> Params:
@@ -149,6 +145,12 @@ def model(
         fe.Prior("mu'", lambda b, goal: b[1] - pred[1], params.var_dmu, rate=k),
     )
     return modalities, priors
+
+
+def free_energy_model(params: Params, state: State) -> fe.Terms:
+    """:func:`model` in the protocol of ``Controller.free_energy_model``: the prior
+    predicts from ``state.mu_prev``."""
+    return model(params, state.mu_prev)
 
 
 def init(params: Params, obs: Obs) -> State:
@@ -183,6 +185,17 @@ def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Arr
     return new, new.tau
 
 
-def readout(params: Params, state: State, obs: Obs) -> dict[str, Array]:
-    del params, obs
-    return {"mu_q": state.mu[0]}
+_TEMPLATE = Controller("uaic", default_params, init, step, readout, validate=validate_params)
+_FACTORY = PresetFactory(
+    _TEMPLATE._replace(free_energy_model=free_energy_model, senses=SENSES),
+    PRESETS,
+    Params._fields,
+    make_params,
+    DEFAULT_PRESET,
+)
+
+
+def controller(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Controller:
+    """The uAIC (``uaic``) at a preset of :data:`PRESETS`, fields overridden
+    (:class:`~maic_jax.controllers.validation.PresetFactory`)."""
+    return _FACTORY(preset, **overrides)

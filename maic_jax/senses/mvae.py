@@ -27,6 +27,10 @@ controller's initial belief needs (encode from joints only).
 Everything numeric is a pure function of ``(MVAE, variables)``: :class:`Model` bundles the
 static :class:`Config`, the flax ``params`` and the data statistics; ``decode_image``,
 ``decode_joints`` and ``encode`` are what the controller differentiates through.
+
+One module for one learned sense: the network, its checkpoint format and its training loop
+all read and write the same :class:`Config`, :class:`Stats` and :class:`Model`, and a
+checkpoint is only valid for the loss and data fingerprint it was trained with.
 """
 
 from __future__ import annotations

@@ -1,0 +1,255 @@
+"""Gradients of the sweep loss through the MJX closed loop, and a gradient search.
+
+The loss ``L`` (mean squared joint goal error over the protocol, the ``loss`` column of
+:mod:`maic_jax.sweep.tables`)::
+
+    L = 1 / (7 T) sum_{t < T} sum_j (q_j(t) - q_goal,j(t))^2       (rad^2, T = n_steps)
+
+is differentiated through the closed loop (controller, FCI torque clip and rate limit,
+mjx.step) with respect to the search coordinates (log of log-scaled dimensions).
+
+Reverse mode cannot pass the ``while_loop`` of MJX's constraint solver, and the solver
+dominates compile time. The plant has no joint-limit rows (an arm past its range is stopped
+and flagged ``over_limit``, :mod:`maic_jax.plant`) and no contacts: its only constraints are
+a payload's own limits (the bottle's water travel). The differentiable rollout therefore
+uses the model with constraints disabled (:func:`differentiable_model`): the same dynamics,
+and the same gradient, for every arm of a bottle-free scenario; with the bottle the water
+may pass its travel limit in the gradient rollout, not in the evaluation. A step that lands
+on a failed arm goes back to the last good point (:func:`grad_search`).
+
+Long horizons use truncated backpropagation: windows of ``window`` ticks, each under
+``jax.checkpoint`` (memory: one carry per window plus one window's ticks), and with
+``truncate=True`` the gradient through the state is stopped at window boundaries (the loss
+of a window then depends on the params only through that window's ticks).
+``mode="forward"`` uses forward mode (``jax.jacfwd``: the cost of about d rollouts, no
+memory growth with the horizon, no truncation needed). Updates are optax's Adam after
+global-norm clipping, skipped when the loss or gradient is not finite; coordinates are
+projected back into the box.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from maic_jax import plant as plant_lib
+from maic_jax import search_space as ss
+from maic_jax.sweep.problem import Problem, sample_dists, trial_keys
+
+PyTree = Any
+
+
+def differentiable_model(model: Any) -> Any:
+    """The model with constraints disabled: no solver ``while_loop``."""
+    from mujoco import mjx
+
+    flags = model.opt.disableflags | mjx.DisableBit.CONSTRAINT
+    return model.replace(opt=model.opt.replace(disableflags=flags))
+
+
+def rollout_loss(
+    problem: Problem,
+    params: PyTree,
+    dist: plant_lib.Disturbance,
+    key: Array,
+    model: Any,
+    *,
+    window: int = 1000,
+    truncate: bool = False,
+) -> tuple[Float[Array, ""], Array]:
+    """(L, failed) of one arm: L the mean squared joint goal error over ``problem.timing``.
+
+    The same closed loop as :func:`maic_jax.rollout.simulate` (observe, goal of the
+    segment, controller step, plant step; a controller's ``slow_step`` every
+    ``slow_every`` ticks), written as windows of ``window`` ticks under ``jax.checkpoint``
+    so reverse mode keeps one carry per window. ``truncate``: stop the gradient through the
+    carried state at window boundaries (truncated backpropagation through time).
+    """
+    ctrl, tm = problem.controller, problem.timing
+    senses = tuple(s for s in ctrl.senses if s != "image")
+    n_goals = problem.goals.q.shape[0]
+    slow = max(ctrl.slow_every, 1)
+    window = max(slow, window - window % slow)
+    n_windows, rest = divmod(tm.n_steps, window)
+
+    def goal_at(tick):
+        seg = jnp.minimum(tick // tm.hold_steps, n_goals - 1)
+        return jax.tree.map(lambda g: g[seg], problem.goals)
+
+    def tick(c, _):
+        ps, cs, s = c
+        obs = plant_lib.observe(dist, ps, senses)
+        goal = goal_at(ps.tick)
+        cs, tau = ctrl.step(params, cs, obs, goal)
+        q_true, _ = plant_lib.true_state(ps)
+        s = s + jnp.sum((q_true - goal.q) ** 2)
+        return (plant_lib.step(problem.plant, model, dist, ps, tau), cs, s), None
+
+    def block(c, _):
+        ps, cs, s = c
+        if ctrl.slow_step is not None:
+            cs = ctrl.slow_step(params, cs, plant_lib.observe(dist, ps, senses), goal_at(ps.tick))
+        return jax.lax.scan(tick, (ps, cs, s), None, length=slow)[0], None
+
+    def run_ticks(c, n):
+        return jax.lax.scan(block, c, None, length=n // slow)[0]
+
+    @jax.checkpoint
+    def one_window(c):
+        return run_ticks(c, window)
+
+    def outer(c, _):
+        c = one_window(c)
+        if truncate:
+            c = (jax.lax.stop_gradient(c[0]), jax.lax.stop_gradient(c[1]), c[2])
+        return c, None
+
+    ps = plant_lib.init(problem.plant, model, problem.q0, key)
+    cs = ctrl.init(params, plant_lib.observe(dist, ps, senses))
+    dtype = problem.q0.dtype
+    c = (ps, cs, jnp.zeros((), dtype))
+    c = jax.lax.scan(outer, c, None, length=n_windows)[0]
+    if rest:
+        c = run_ticks(c, rest)
+    ps, _, s = c
+    loss = s / (tm.n_steps * problem.q0.shape[0])
+    failed = ps.diverged | ps.over_limit | (ps.n_bad_torque > 0) | ~jnp.isfinite(loss)
+    return loss, failed
+
+
+def make_coord_loss(
+    problem: Problem,
+    space: ss.Space,
+    *,
+    n_arms: int = 1,
+    window: int = 1000,
+    truncate: bool = False,
+    mode: str = "reverse",
+) -> Callable[[Array], tuple[Array, Array, Array]]:
+    """A jitted ``theta -> (L, dL/dtheta, failed)`` over ``n_arms`` seeded arms (mean L).
+
+    ``theta`` (d,) are the search coordinates of :func:`maic_jax.search_space.to_coords`
+    (log of log-scaled dimensions); ``mode`` ``"reverse"`` (grad) or ``"forward"`` (jacfwd),
+    both on :func:`differentiable_model`.
+    """
+    if mode not in ("reverse", "forward"):
+        raise ValueError(f"gradient mode must be 'reverse' or 'forward', got {mode!r}")
+    ids = np.arange(n_arms)
+    k_dist, k_arm = trial_keys(problem._replace(common_noise=False), ids)
+    dists = sample_dists(problem, k_dist)
+    model = differentiable_model(problem.plant.model)
+    base = problem.base_params
+    is_log = jnp.asarray([d.log for d in space])
+
+    def params_of(theta):
+        vals = jnp.where(is_log, jnp.exp(theta), theta)
+        fields = {}
+        for j, d in enumerate(space):
+            b = jnp.asarray(getattr(base, d.name))
+            fields[d.name] = (
+                vals[j] * b if d.mode == "scale" else jnp.broadcast_to(vals[j], b.shape)
+            ).astype(b.dtype)  # noqa: E501
+        return ss.replace(base, **fields)
+
+    def mean_loss(theta):
+        p = params_of(theta)
+        loss, failed = jax.vmap(
+            lambda d, k: rollout_loss(problem, p, d, k, model, window=window, truncate=truncate)
+        )(dists, k_arm)
+        return jnp.mean(loss), jnp.any(failed)
+
+    if mode == "reverse":
+        vg = jax.value_and_grad(mean_loss, has_aux=True)
+
+        def f(theta):
+            (loss, failed), g = vg(theta)
+            return loss, g, failed
+
+    else:
+
+        def with_aux(theta):
+            loss, failed = mean_loss(theta)
+            return loss, (loss, failed)
+
+        def f(theta):
+            g, (loss, failed) = jax.jacfwd(with_aux, has_aux=True)(theta)
+            return loss, g, failed
+
+    return jax.jit(f)
+
+
+class GradStep(NamedTuple):
+    """One iterate of :func:`grad_search`."""
+
+    it: int
+    values: np.ndarray  # (d,) search values
+    loss: float
+    grad_norm: float
+    failed: bool
+
+
+def grad_search(
+    problem: Problem,
+    space: ss.Space,
+    init_values: np.ndarray,
+    *,
+    steps: int = 20,
+    lr: float = 0.05,
+    clip: float = 1.0,
+    n_arms: int = 1,
+    window: int = 1000,
+    truncate: bool = False,
+    mode: str = "reverse",
+    callback: Callable[[GradStep], None] | None = None,
+) -> list[GradStep]:
+    """Adam on the search coordinates after global-norm clipping (optax), projected into
+    the box. A step that lands on a failed arm (or a non-finite loss or gradient) goes back
+    to the last good point and halves the step size from then on. Returns every iterate
+    (the last one has no update after it)."""
+    import optax
+
+    f = make_coord_loss(problem, space, n_arms=n_arms, window=window, truncate=truncate, mode=mode)
+    lo, hi = (jnp.asarray(b) for b in ss.coord_bounds(space))
+    opt = optax.apply_if_finite(
+        optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr)), max_consecutive_errors=5
+    )
+    theta = jnp.asarray(ss.to_coords(space, np.asarray(init_values)[None])[0])
+    theta = jnp.clip(theta, lo, hi)
+    state = opt.init(theta)
+    is_log = np.array([d.log for d in space])
+    out = []
+    good, scale = None, 1.0
+    for it in range(steps + 1):
+        loss, g, failed = f(theta)
+        th = np.asarray(theta)
+        rec = GradStep(
+            it,
+            np.where(is_log, np.exp(th), th),
+            float(loss),
+            float(jnp.linalg.norm(g)),
+            bool(failed),
+        )
+        out.append(rec)
+        if callback is not None:
+            callback(rec)
+        if it == steps:
+            break
+        ok = not failed and np.isfinite(rec.loss) and np.all(np.isfinite(np.asarray(g)))
+        if ok:
+            good = (theta, state, g)
+        elif good is not None:
+            # the step left the region where the arm succeeds: back to the last good point
+            # with half the step (a failed arm's loss gives no usable direction)
+            theta, state, g = good
+            scale *= 0.5
+        else:
+            g = jnp.full_like(g, jnp.nan)  # the start failed: apply_if_finite skips
+        upd, state = opt.update(g, state, theta)
+        upd = scale * upd  # theta is one (d,) array
+        theta = jnp.clip(optax.apply_updates(theta, upd), lo, hi)
+    return out

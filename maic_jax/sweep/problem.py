@@ -1,0 +1,99 @@
+"""One sweep problem: a controller on a scenario's protocol, and its trials' random draws.
+
+A trial is its index: its keys (disturbance draw, sensor noise) are folded from the
+problem's seed and the index (:func:`trial_keys`), so the trials ``0 .. N-1`` of a sweep are
+a pure function of its description and any subset of them can be run again.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from maic_jax import controllers as registry
+from maic_jax import plant as plant_lib
+from maic_jax import rollout
+from maic_jax import scenarios as scen
+from maic_jax.types import Controller
+
+PyTree = Any
+
+
+class Problem(NamedTuple):
+    """What a batch of trials of one controller on one protocol needs (static + data)."""
+
+    controller: Controller
+    scenario: scen.Scenario
+    plant: plant_lib.Plant
+    timing: rollout.Timing
+    goals: Any
+    q0: Array
+    base_params: PyTree
+    seed: int
+    common_noise: bool  # every trial sees the same disturbance draw (common random numbers)
+
+
+_PLANTS: dict[Any, plant_lib.Plant] = {}
+
+
+def plant_for(sc: scen.Scenario) -> plant_lib.Plant:
+    """One plant per structure (the bottle or none), so compiled runners are reused."""
+    key = (sc.bottle, jax.config.jax_enable_x64)
+    if key not in _PLANTS:
+        _PLANTS[key] = scen.build_plant(sc)
+    return _PLANTS[key]
+
+
+def get_controller(controller: str | Controller) -> Controller:
+    """The registered controller of that name, or the controller itself."""
+    return registry.get(controller) if isinstance(controller, str) else controller
+
+
+def make_problem(
+    controller: str | Controller,
+    scenario: str | scen.Scenario = "vanilla",
+    *,
+    quick: bool = False,
+    duration_s: float | None = None,
+    seed: int = 0,
+    common_noise: bool = True,
+    base_params: PyTree | None = None,
+    plant: plant_lib.Plant | None = None,
+) -> Problem:
+    """A controller on a scenario's protocol (``quick``: 5 s per goal), seeded."""
+    ctrl = get_controller(controller)
+    if "image" in ctrl.senses:
+        raise ValueError(f"{ctrl.name}: sweeps of image controllers are not supported here")
+    sc = scen.get(scenario) if isinstance(scenario, str) else scenario
+    sc = scen.quick(sc) if quick else sc
+    plant = plant_for(sc) if plant is None else plant
+    dtype = plant.model.opt.timestep.dtype
+    tm = rollout.timing(sc, plant.dt, duration_s, block=ctrl.slow_every)
+    params = ctrl.default_params() if base_params is None else base_params
+    if ctrl.validate is not None:
+        params = ctrl.validate(params)
+    goals = rollout.make_goals(sc, ctrl.senses, dtype)
+    q0 = jnp.asarray(sc.start, dtype)
+    return Problem(ctrl, sc, plant, tm, goals, q0, params, seed, common_noise)
+
+
+def trial_keys(problem: Problem, ids: np.ndarray) -> tuple[Array, Array]:
+    """(disturbance keys, arm keys) per trial: from the trial index, or one pair for all
+    trials when ``common_noise``."""
+    base = jax.random.PRNGKey(problem.seed)
+    ids = np.asarray(ids)
+    src = np.zeros_like(ids) if problem.common_noise else ids
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(base, i)))(jnp.asarray(src))
+    return keys[:, 0], keys[:, 1]
+
+
+def sample_dists(problem: Problem, dist_keys: Array) -> plant_lib.Disturbance:
+    """The scenario's disturbances drawn from ``dist_keys`` (one per trial)."""
+    dtype = problem.plant.model.opt.timestep.dtype
+    return jax.vmap(lambda k: scen.sample_disturbance(problem.scenario, problem.plant, k, dtype))(
+        dist_keys
+    )
