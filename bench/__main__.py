@@ -17,6 +17,7 @@ import argparse
 import importlib
 import inspect
 import json
+import os
 import pkgutil
 import sys
 import time
@@ -90,7 +91,23 @@ def options_for(run, args: argparse.Namespace) -> dict:
     return given
 
 
+#: Environment variables that options used to be read from -> the flag that replaced them.
+RETIRED_ENV = {
+    "BENCH_CONTROLLERS": "--controllers",
+    "BENCH_BATCHES": "--batches",
+    "BENCH_STEPS": "--steps",
+    "BENCH_ARM_CHUNK": "--arm-chunk",
+    "BENCH_ARM_CHUNKS": "--arm-chunks",
+    "BENCH_REPEATS": "--repeats",
+    "BENCH_PLANTS": "nothing (there is one plant)",
+}
+
+
 def main(argv=None) -> int:
+    for name, flag in RETIRED_ENV.items():
+        if name in os.environ:
+            print(f"python -m bench: error: {name} is not read; use {flag}", file=sys.stderr)
+            return 2
     args = parse(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -4,12 +4,12 @@ without running it.
     python -m bench --only compile_scaling [--controllers aic] [--batches 1048576,8388608]
                                            [--steps 20] [--arm-chunk N]
 
-Why (docs/performance.md): on a GPU the closed loop at 16.8M arms and past it never finished
-compiling inside a device call, so no out-of-memory row exists. The rollout here is lowered
-from shapes and only compiled, so no arm's array is ever made: a size past a device's memory
-still compiles and reports the bytes it would ask for, and a compile whose time jumps with
-the batch shows up as a compile, not as a run. On a GPU each row also says whether those
-bytes fit the device's allocator limit.
+Why (docs/performance.md): on a GPU one vmap of the closed loop past 8.4M arms can compile
+for minutes, so a run that outlasts its time box says nothing about memory. The rollout
+here is lowered from shapes and only compiled, so no arm's array is ever made: a size past
+a device's memory still compiles and reports the bytes it would ask for, and a compile
+whose time jumps with the batch shows up as a compile, not as a run. On a GPU each row also
+says whether those bytes fit the device's allocator limit.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Small GPU measurements that fit a short device call (a full ``python -m bench`` run did not).
+"""Small GPU measurements that fit a short device call.
 
     python -m bench.gpu_partial latency maic-vae aic     # -> step_latency_partial-<platform>.json
     python -m bench.gpu_partial mpc                      # -> mpc_partial-<platform>.json

@@ -72,6 +72,15 @@ case $part in
   latency|mvae_train)
     if [ ${#flags[@]} -gt 0 ]; then echo "gpu_suite: $part takes no bench flags" >&2; exit 2; fi ;;
   plant|closed_loop|aic_ratio|memory_limit|arm_chunks|compile|loop_overhead|sweeps|gain_search) ;;
+  a) echo "gpu_suite: part a is now 'latency'" >&2; exit 2 ;;
+  b) echo "gpu_suite: part b is now 'plant' and 'closed_loop'" >&2; exit 2 ;;
+  c|search) echo "gpu_suite: part $part is now 'gain_search'" >&2; exit 2 ;;
+  vaeloop) echo "gpu_suite: part vaeloop is now 'closed_loop --controllers maic-vae'" >&2; exit 2 ;;
+  big|mem|limit) echo "gpu_suite: part $part is now 'memory_limit'" >&2; exit 2 ;;
+  chunk) echo "gpu_suite: part chunk is now 'memory_limit --arm-chunk N'" >&2; exit 2 ;;
+  chunksize) echo "gpu_suite: part chunksize is now 'arm_chunks'" >&2; exit 2 ;;
+  loop) echo "gpu_suite: part loop is now 'loop_overhead'" >&2; exit 2 ;;
+  mvae) echo "gpu_suite: part mvae is now 'mvae_train'" >&2; exit 2 ;;
   *) echo "gpu_suite: unknown part $part (see the header of $0)" >&2; exit 2 ;;
 esac
 r=${BENCH_TMP:-/tmp/r}  # where the JSON is made and packed from

@@ -11,7 +11,7 @@ Per arm-step, best of ``repeats`` timed calls after a compiling one, same batch 
   ``rollout.model_arg``), instead of passed as an argument.
 
 The difference between ``hand`` and ``runner`` is the rollout's own cost (log periods,
-carry layout, arguments instead of constants); docs/performance.md says what it showed.
+carry layout, arguments instead of constants); docs/performance.md gives the figures.
 
     python -m bench --only loop_overhead [--batches 65536] [--steps 1000] [--repeats 3]
 """

@@ -14,7 +14,7 @@
   other jobs on a shared machine (a single arm runs on about one core).
 - ``single_lapack`` / ``batched_lapack``: the same plans with the 7 x 7 Cholesky factors and
   solves done by ``jax.scipy.linalg`` (LAPACK / cuSOLVER custom calls) instead of
-  :mod:`maic_jax.small_linalg` (attempt 23 in docs/performance.md). On the CPU the batched
+  :mod:`maic_jax.small_linalg`. On the CPU the batched
   LAPACK variant stops at 16 arms: with jaxlib 0.10 a batch of 32 or more deadlocks XLA's
   thread pool, the reason small_linalg exists.
 - Baseline in the same run, why the model is our own rigid-body code: one forward-dynamics

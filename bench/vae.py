@@ -8,8 +8,8 @@ Figures (median of warm, jitted calls, one arm):
   ``slow_step_subpixel_us`` / ``slow_step_dilated_us``: the same with each form of the
   decoder's transposed convs (``mvae.UPCONV_METHODS``; the default picks one per backend);
   ``*_fixed_params_us``: params baked into the compiled function (a deployed loop);
-  ``slow_step_in_cond_us``: the update inside a ``lax.cond`` on the vision switch (the form
-  before attempt 15), to time the conditional itself.
+  ``slow_step_in_cond_us``: the update inside a ``lax.cond`` on the vision switch (which
+  ``slow_step`` avoids with a select), to time the conditional itself.
 - ``camera_us``: one in-loop 128x128 frame (analytic ray casting); ``camera_mjx_ray_us``:
   the same frame by ``mjx.ray`` (the alternative we did not choose), for comparison.
 - ``tick_with_vision_us``: camera + slow step + fast step: the worst tick, i.e. what the
@@ -100,8 +100,8 @@ def run(
     out["fast_step_us"] = _median_us(jax.jit(mv.step), params, state, obs, goal, n=n)
     out["slow_step_us"] = _median_us(jax.jit(mv.slow_step), params, state, obs, goal, n=n)
 
-    # the same update inside a lax.cond on the vision switch, as slow_step had it before
-    # attempt 15: the cond's own cost, against slow_step_us in this run
+    # the same update inside a lax.cond on the vision switch (slow_step uses a select):
+    # the cond's own cost, against slow_step_us in this run
     def in_cond(p, s, o, g):
         on = jnp.asarray(p.use_image) > 0
         return jax.lax.cond(on, mv.slow_step, mv.slow_step, p, s, o, g)

@@ -1,7 +1,7 @@
 """XLA flags the package needs, set before jax initialises its backend.
 
 MJX on CPU with jax 0.10.x runs ~800x slower with XLA's CPU fusion emitters (measured on
-the 2-core CI machine, see docs/benchmarks.md), so the package turns them off. XLA reads
+the 2-core CI machine, see docs/performance.md), so the package turns them off. XLA reads
 ``XLA_FLAGS`` when the first backend is created, which is after ``import jax`` but before
 the first computation; we therefore set it on import of ``maic_jax`` and check it worked.
 """

@@ -179,7 +179,7 @@ def run_table(
     # thread pool. Tracing holds the GIL but XLA's compiles and runs release it, so on two
     # cores two jobs overlap well. Jobs start longest first (controllers that render images,
     # then bigger groups), so the long MAIC-VAE runs do not come last and leave a core idle
-    # (docs/performance.md, "the full table", attempt 14).
+    # (docs/performance.md).
     jobs = []
     for ctrl in ctrls:
         p = (params or {}).get(ctrl.name)

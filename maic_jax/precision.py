@@ -1,8 +1,8 @@
 """Numerical precision policy.
 
-float32 on GPU (throughput), float64 on CPU: MJX on the 2-core CPU ran ~2x faster in
-float64 than in float32 at batch 1 (27k vs 14k arm-steps/s; see
-``python -m bench --only plant`` in docs/benchmarks.md for the run that checks it).
+float32 on GPU (throughput), float64 on CPU: MJX on the 2-core CPU runs faster in float64
+than in float32 at 1, 128 and 1,024 arms (50.3k against 17.5k arm-steps/s at 1,024;
+``python -m bench --only plant``, ``bench/results/plant-cpu.json``).
 Entry points (CLI, sweeps, benchmarks, the tests) call :func:`configure`; library
 functions themselves follow the dtype of their inputs.
 """

@@ -101,7 +101,7 @@ SPACES: dict[str, Space] = {
 }
 
 #: Ranges by field name for controllers without a declared space (auto_space): the MAIC
-#: paper's end-effector variance 6 and rates k_ee 1.4, k_q 1.5, k_v 0.2 (facts.md).
+#: paper's end-effector variance 6 and rates k_ee 1.4, k_q 1.5, k_v 0.2 (Meo et al.).
 FIELD_HINTS: dict[str, Dim] = {
     **{d.name: d for d in _VARIANCES},
     "var_ee": Dim("var_ee", 0.1, 100.0),

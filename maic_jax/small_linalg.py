@@ -10,7 +10,7 @@ Hessian). Under ``vmap`` every operation is elementwise over the batch. Why not
   thread and waits for pieces queued behind the others: a deadlock. On the 2-core machine a
   ``jit(vmap(mpc.slow_step))`` of 32 or more arms never returned (native stacks: both
   ``tf_XLAEigen`` threads in ``ParallelBatchMap`` -> ``BlockingCounter::Wait`` under
-  ``lapack_dtrsm_ffi``; docs/performance.md, "batched MPC plans on the CPU").
+  ``lapack_dtrsm_ffi``).
 - A factor of n = 7 is ~n^3/6 = 57 multiply-adds: at that size the library call buys no
   speed (one MPC plan on the CPU takes the same time either way, ``bench/mpc.py``).
 
@@ -23,7 +23,7 @@ and ``A x = b`` by forward substitution ``L y = b`` then back substitution ``L^T
 each row from the full product with the part not yet solved still zero. The loops are
 ``lax.fori_loop`` over one uniform body: unrolled at trace time they compiled the MPC's
 plan 5 s slower on the CPU (14.0 s against 11.2 s, 64 arms 19.4 against 14.4 s) for a 5%
-faster batched plan (a probe of session 10; 9.6 s with jax.scipy). The full products do
+faster batched plan (9.6 s with jax.scipy). The full products do
 twice the multiply-adds of the triangular ones: a few hundred for n = 7.
 A matrix that is not positive definite gives NaN from the first failing column on, as
 ``jax.scipy.linalg.cho_factor`` does.

@@ -314,7 +314,7 @@ def test_runner_with_the_model_folded_in_equals_the_model_passed():
     assert float(passed.acc["goal"]["n"][0][0]) == 200 * 7  # 4 goals x 50 ticks x 7 joints
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12), passed.acc, folded.acc)
     assert all(np.array_equal(passed.flags[k], folded.flags[k]) for k in passed.flags)
-    # the backend's choice (attempt 21): folded on this CPU, the model itself when not folded
+    # the backend's choice (rollout.model_arg): folded on this CPU, the model itself when not folded
     assert rollout.model_arg(plant) is None and rollout.model_arg(plant, fold=False) is plant.model
     batched = rollout.make_runner(
         plant, ctrl, rollout.timing(sc, plant.dt), model_in_axes=scen.model_in_axes(plant.model)
@@ -324,7 +324,7 @@ def test_runner_with_the_model_folded_in_equals_the_model_passed():
 
 
 def test_runner_in_arm_chunks_equals_one_vmap_over_every_arm():
-    # arm_chunk splits the arms inside the one program (attempt 26): 10 arms in chunks of 4
+    # arm_chunk splits the arms inside the one program: 10 arms in chunks of 4
     # are two full chunks and a remainder of 2. A gain sweep's per-arm params are split with
     # the arms; shared params are closed over (the same gains stacked must give the same),
     # here in chunks of 5: no remainder.

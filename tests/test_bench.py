@@ -255,10 +255,9 @@ def test_the_arm_chunk_benchmark_compares_each_chunk_with_one_vmap(monkeypatch):
 
 
 def test_the_committed_benchmarks_page_is_what_the_committed_results_render_to(tmp_path):
-    # docs/benchmarks.md is generated (from bench/results/*.json and docs/performance.md):
-    # a hand edit, or a result or narrative change without a re-render, shows up here, and
-    # rendering twice must give the same bytes (a page that changes on every render hides
-    # real changes in its diff)
+    # docs/benchmarks.md is generated (from bench/results/*.json): a hand edit, or a result
+    # change without a re-render, shows up here, and rendering twice must give the same
+    # bytes (a page that changes on every render hides real changes in its diff)
     from pathlib import Path
 
     from bench import render

@@ -354,7 +354,7 @@ def test_sharded_equals_unsharded(unsharded, sharded_csv):
 
 
 def test_the_model_passed_equals_the_model_folded_in(unsharded, tmp_path, monkeypatch):
-    # a GPU's default (attempt 21): the plant's model replicated on the mesh and passed to
+    # a GPU's default (rollout.model_arg): the plant's model replicated on the mesh and passed to
     # the rollout instead of folded into it; the same trials to rounding
     from maic_jax import rollout
     from maic_jax.sweep import batch

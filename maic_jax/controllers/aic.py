@@ -31,7 +31,7 @@ Controller of one, with fields overridden):
   var_mu 5, var_dmu 10, k_mu 11.67, k_a 200 (1 kHz, on top of the robot's gravity
   compensation, which is exactly our plant's FCI). Chosen as the default because it was
   published for this controller on this robot with this torque interface, and it is
-  robust here: stable for k_a from 20 to thousands (facts.md, checked again below).
+  robust here: stable for k_a from 20 to thousands (checked below).
 - ``"maic"``: the MAIC paper's values, var_q 3, var_dq 3, var_mu 5, var_dmu 5, k_mu 18.67,
   k_a 9 as printed in the paper. ``"maic-code"``: the same with the authors' code's
   k_a = 900.
@@ -44,7 +44,7 @@ steady-phase RMS joint goal error:
 
 - ``pezzato`` (k_a 200): 0.0021 0.0030 0.0049 0.0040; steady RMS 0.016
 - ``pezzato`` with k_a 20: 0.012 0.002 0.037 0.034; with k_a 2000: 0.0024 0.0033 0.0050
-  0.0042 (stable across 20..2000, as facts.md says)
+  0.0042 (stable across 20..2000)
 - ``maic`` (k_a 9): 0.079 0.156 0.297 0.494; steady RMS 0.126 (the integral action is
   100x slower than the code's and the arm does not reach the goals within the hold)
 - ``maic-code`` (k_a 900): 0.0011 0.0016 0.0025 0.0021; steady RMS 0.013
@@ -155,7 +155,7 @@ def all_finite(*arrays: Array) -> Array:
 
     One reduction over the arrays concatenated, so XLA emits one kernel where a sum of
     per-array reductions gave one each; on the CPU each kernel of a small step costs up to
-    a microsecond of the call (attempt 22 in docs/performance.md)."""
+    a microsecond of the call."""
     flat = jnp.concatenate([jnp.ravel(a) for a in arrays])
     return jnp.isfinite(jnp.sum(flat * 0))
 

@@ -402,7 +402,7 @@ def slow_step(params: Params, state: State, obs: Obs, goal: Goal) -> State:
     dtype = state.z.dtype
     # The error needs g_v(z) whether vision is on or off, and the drive's VJP reuses that
     # decode, so both are computed and the switch is a select: with a lax.cond here the
-    # update took 0.61 ms on an H100 instead of 0.54 (docs/performance.md, attempt 15).
+    # update takes 0.61 ms on an H100 instead of 0.54 (bench/results/vae-gpu.json).
     drive, g = _visual_update(params, state, obs, goal)
     drive = jnp.where(on, drive, 0.0).astype(dtype)
     err = _image_error(obs.image, g).astype(dtype)

@@ -22,7 +22,8 @@ tests check it against the published hand-written update. The torque is clipped 
 ``panda.TAU_MAX``; a tick whose reading (or update) is not finite holds the last good
 belief, integral and torque and counts the tick in ``State.n_bad``.
 
-Presets (:data:`PRESETS`; facts.md; :func:`controller` builds the Controller of one):
+Presets (:data:`PRESETS`, as published by Baioumy et al. 2021 and in the authors' code,
+cpezzato/unbiased_aic; :func:`controller` builds the Controller of one):
 
 - ``"baioumy"``: Kp 45, Kd 15, Ki 1e-4; var_q 1, var_dq 1, var_mu 5, var_dmu 10,
   k_mu 11.67; the last joint's Kp, Kd scaled by 0.3 (our reading of "last joint x0.3");
@@ -36,8 +37,9 @@ friction on, float64, seed 0; final max_j |q_j - q_goal_j| at the end of goals 1
 - ``baioumy``: 0.0003 0.0004 0.0013 0.0002; steady RMS 0.0003 (peak |tau| reaches the
   12 Nm limit of joints 5-6 after goal switches, where the clip holds it)
 - ``baioumy-later``: 0.066 0.056 0.076 0.066; steady RMS 0.050: the saturated integral
-  (Ki max_i = 2 Nm against Kp down to 4 Nm/rad) leaves the slow-unwinding offset facts.md
-  describes; with k_mu 51.6 (that tuning's own config file) the same.
+  (Ki max_i = 2 Nm against Kp down to 4 Nm/rad) leaves a steady offset of about
+  Ki max_i / Kp that takes minutes to unwind; with k_mu 51.6 (that tuning's own config
+  file) the same.
 
 No value needed tuning for our plant.
 """

@@ -494,7 +494,10 @@ def _fmt_value(v: Any) -> str:
         s += f" (n={v.n}" + (f", {v.n_failed} failed)" if v.n_failed else ")")
         return s
     if isinstance(v, float):
-        return f"{v:+.1%}" if np.isfinite(v) else str(v)
+        if not np.isfinite(v):
+            return str(v)
+        # a relative change; past +-1000 % the ratio reads better
+        return f"{v:+.1%}" if abs(v) < 10 else f"{v:+.3g} (x{1 + v:.3g})"
     if isinstance(v, (list, tuple)):
         return ", ".join(map(str, v))
     return str(v)

@@ -129,7 +129,7 @@ _PHASES = ((0, (1, 0)), (1, (0, 1)))
 #: on a CPU, dilated on other backends. On the H100 the visual update took 0.53 ms with the
 #: dilated form and 0.86 ms with the sub-pixel one in the same run: the four small convs
 #: and the interleave cost more kernel launches than they save; on the 2-core CPU the
-#: sub-pixel form is the faster (``docs/performance.md``, attempts 6 and 12).
+#: sub-pixel form is the faster (``bench/results/vae-gpu.json``, ``vae-cpu.json``).
 UPCONV_METHODS = ("auto", "subpixel", "dilated")
 IMAGE_DTYPES = ("float32", "float64", None)  # Model.image_dtype; None: follow z
 
@@ -150,10 +150,9 @@ def upsample_conv(
     Computed per phase as a plain 2x2 convolution, the same sums (equal to the flax layer:
     ``tests/test_mvae.py``) skip the products with the dilation's zeros (a quarter of the
     multiply-adds) and run on XLA:CPU's convolution fast path, which a dilated input does
-    not: with this and one decoder pass per update, the MAIC-VAE visual update on the 2-core
-    CPU went from 19.6 to 8.3 ms (``docs/performance.md``, attempt 6). A single 3x3
-    convolution with 4 Co outputs (one op instead of four) was about 2x slower in a probe of
-    the same update; not kept.
+    not (on the 2-core CPU the visual update takes 4.66 ms in this form against 5.16 ms
+    dilated, ``bench/results/vae-cpu.json``). A single 3x3 convolution with 4 Co outputs
+    (one op instead of four) is about 2x slower in the same update.
     """
     if method not in UPCONV_METHODS:
         raise ValueError(f"upsample_conv: method must be one of {UPCONV_METHODS}, got {method!r}")
@@ -291,7 +290,7 @@ class Model:
     - ``image_dtype``: the float dtype g_v computes in (:data:`IMAGE_DTYPES`), its input cast
       to it and its image cast back to z's dtype; ``None``: z's dtype. The default,
       float32, is the precision the weights were trained in. Under x64 on a CPU it makes
-      the camera-rate update 1.5x faster than float64 (docs/performance.md, attempt 16);
+      the camera-rate update 1.5x faster than float64 (4.6 against 6.9 ms on the 2-core CPU);
       the image differs from a float64 decode by about 1e-7.
     """
 

@@ -180,8 +180,8 @@ def evaluate_experiments(
 
 def _plant_model(problem: Problem, mesh) -> Any:
     """The runner's ``model`` for the plant's own: None (folded into the compiled rollout,
-    the CPU's default) or the model replicated on the mesh (passed, the GPU's; attempt 21
-    in docs/performance.md)."""
+    the CPU's default) or the model replicated on the mesh (passed, the GPU's, where it runs
+    4% faster than folded; docs/performance.md)."""
     model = rollout.model_arg(problem.plant)
     return None if model is None else put_shared(model, mesh)
 
