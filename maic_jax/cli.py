@@ -25,7 +25,7 @@ import maic_jax  # noqa: F401  (XLA flags before jax initialises)
 
 TABLE_CONTROLLERS = ("ic", "aic", "uaic", "maic-gp", "maic-vae", "mpc")
 ABLATIONS = (("maic-gp", "maic-gp-ablated"), ("maic-vae", "maic-vae-ablated"))
-COMMAND_MODULES = ("maic_jax.export",)
+COMMAND_MODULES = ("maic_jax.export", "maic_jax.reproduce.run")
 
 
 class CliError(Exception):

@@ -38,6 +38,10 @@ Multi-rate controllers (``slow_every`` > 0, e.g. the MPC at 10 Hz): the caller c
 ``step``, with the same readings and goal (tick 0 included), as
 :func:`maic_jax.rollout.simulate` does.
 
+One module for one concept, the artifact: what is lowered, the calling convention, the
+metadata that describes it and the command line that writes it must change together, or
+an artifact and its loader disagree.
+
 Precision: the artifact is traced in one dtype (``float64`` by the CPU policy of
 :mod:`maic_jax.precision`, ``float32`` for GPUs with ``--dtype float32``), recorded in
 the metadata; the loader checks every input's dtype.
@@ -102,7 +106,15 @@ def _is_array(x: Any) -> bool:
 
 def cast_params(params: PyTree, dtype) -> PyTree:
     """Floating array leaves to ``dtype``, other array leaves to jax arrays; Python scalars
-    (static settings) unchanged. Call under the x64 setting of the export."""
+    (static settings) unchanged. Call under the x64 setting of the export.
+
+    Args:
+        params: a params pytree.
+        dtype: the float dtype (``"float64"`` or ``"float32"``).
+
+    Returns:
+        The pytree with its array leaves cast.
+    """
 
     def cast(x):
         if not _is_array(x):
@@ -157,7 +169,19 @@ def _like(old: Any, new: Any, where: str) -> Any:
 
 def override_params(params: PyTree, values: Mapping[str, Any], where: str = "") -> PyTree:
     """``params`` with the fields named in ``values`` replaced (nested mappings for nested
-    params). Unknown names raise ValueError listing the fields."""
+    params). Unknown names raise ValueError listing the fields.
+
+    Args:
+        params: a params pytree of named fields (NamedTuple, dataclass or mapping).
+        values: field -> value (JSON values; a mapping for a nested field).
+        where: the path prefix of the fields, for messages.
+
+    Returns:
+        The params with those fields replaced, each converted like the value it replaces.
+
+    Raises:
+        ValueError: an unknown field or a value that does not fit.
+    """
     fields = _fields(params)
     if fields is None:
         raise ValueError(f"params: {where or 'params'} has no named fields to set")
@@ -175,6 +199,17 @@ def params_from_json(ctrl: Controller, path: str | Path) -> PyTree:
     """Default params of ``ctrl`` overridden by a JSON file (e.g. a sweep's best point).
 
     Accepted: ``{"k_a": 300, ...}`` or ``{"controller": NAME, "params": {...}}``.
+
+    Args:
+        ctrl: the controller.
+        path: the JSON file.
+
+    Returns:
+        The controller's default params with the file's fields.
+
+    Raises:
+        ValueError: an unreadable file, invalid JSON, another controller's file, or a field
+            :func:`override_params` refuses.
     """
     try:
         obj = json.loads(Path(path).read_text())
@@ -201,7 +236,14 @@ def _sha256(b: bytes) -> str:
 
 def describe(tree: PyTree) -> Any:
     """A JSON-able description of a params pytree: small arrays as values, large ones (learned
-    weights) as ``{"shape", "dtype", "sha256"}``, Python scalars as they are."""
+    weights) as ``{"shape", "dtype", "sha256"}``, Python scalars as they are.
+
+    Args:
+        tree: a params pytree.
+
+    Returns:
+        Nested dicts and lists of JSON values.
+    """
     if _is_array(tree):
         a = np.asarray(tree)
         if a.size <= MAX_LISTED:
@@ -225,7 +267,15 @@ def describe(tree: PyTree) -> Any:
 def reading_shapes(
     ctrl: Controller, image_shape: tuple[int, int] | None = None
 ) -> dict[str, tuple[int, ...]]:
-    """Per-arm shapes of the readings the controller takes (``q``, ``dq`` + its senses)."""
+    """Per-arm shapes of the readings the controller takes (``q``, ``dq`` + its senses).
+
+    Args:
+        ctrl: the controller.
+        image_shape: (H, W) of the image sense (default: the camera's 128 x 128).
+
+    Returns:
+        Reading name -> per-arm shape: ``q`` (7,), ``dq`` (7,) [, ``ee`` (3,)] [, ``image`` (H, W)].
+    """
     shapes: dict[str, tuple[int, ...]] = {"q": (panda.N_JOINTS,), "dq": (panda.N_JOINTS,)}
     if "ee" in ctrl.senses:
         shapes["ee"] = (3,)
@@ -240,7 +290,14 @@ def reading_shapes(
 
 def default_jax_window(version: str = jax.__version__) -> dict[str, str]:
     """Versions the loader accepts: from the exporting jax up to (excluding) two minor
-    releases later (jax.export keeps artifacts loadable by later releases for >= 6 months)."""
+    releases later (jax.export keeps artifacts loadable by later releases for >= 6 months).
+
+    Args:
+        version: the exporting jax's version.
+
+    Returns:
+        ``{"min": version, "below": "major.minor+2"}``.
+    """
     parts = [int("".join(c for c in p if c.isdigit()) or 0) for p in version.split(".")[:2]]
     major, minor = (parts + [0, 0])[:2]
     return {"min": version, "below": f"{major}.{minor + 2}"}
@@ -269,7 +326,23 @@ def export_controller(
     """Serialise ``ctrl``'s init, step (and slow_step) with ``params`` (default: its
     defaults) baked in, or taken as inputs when ``pass_params``. See the module docstring
     for the calling convention. ``dtype``: ``"float64"`` or ``"float32"`` (default: the
-    precision policy of this machine, float64 on CPU)."""
+    precision policy of this machine, float64 on CPU).
+
+    Args:
+        ctrl: a Controller or a registered name.
+        params: its params (default: its defaults), validated.
+        platforms: the lowering platforms, among :data:`PLATFORMS`.
+        pass_params: take the params' array leaves as inputs instead of baking them in.
+        dtype: ``"float64"`` or ``"float32"``.
+        image_shape: (H, W) of the image sense (default: the camera's).
+        jax_window: the jax versions the loader accepts (default :func:`default_jax_window`).
+
+    Returns:
+        The :class:`ExportedController` (metadata and serialised files).
+
+    Raises:
+        ValueError: unknown platforms or dtype, or params the controller rejects.
+    """
     from maic_jax import controllers, precision
 
     ctrl = controllers.get(ctrl) if isinstance(ctrl, str) else ctrl
@@ -440,7 +513,15 @@ def _export(ctrl, params, platforms, pass_params, dtype, image_shape, jax_window
 
 def save(exported: ExportedController, out: str | Path) -> Path:
     """Write an export into directory ``out`` (created) with a copy of the loader; the
-    metadata is written last, so an interrupted save is refused by the loader."""
+    metadata is written last, so an interrupted save is refused by the loader.
+
+    Args:
+        exported: the export.
+        out: the directory (created).
+
+    Returns:
+        ``out`` as a Path.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stale = out / METADATA_FILE
@@ -456,13 +537,28 @@ def save(exported: ExportedController, out: str | Path) -> Path:
 
 
 def export(name: str, out: str | Path, params: PyTree | None = None, **kw: Any) -> Path:
-    """Export controller ``name`` into ``out`` (see :func:`export_controller`)."""
+    """Export controller ``name`` into ``out`` (see :func:`export_controller`).
+
+    Args:
+        name: a registered controller name.
+        out: the directory (created).
+        params: its params (default: its defaults).
+        **kw: the options of :func:`export_controller` (``platforms``, ``pass_params``, ``dtype``,
+            ...).
+
+    Returns:
+        The directory written.
+    """
     return save(export_controller(name, params, **kw), out)
 
 
 def loader_module():
     """The one-file loader imported from its file under the name ``export_loader``, as the
-    copy written beside an artifact is imported (for tests and benchmarks in-process)."""
+    copy written beside an artifact is imported (for tests and benchmarks in-process).
+
+    Returns:
+        The module ``export_loader`` (a fresh import of ``maic_jax/export_loader.py``).
+    """
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(
@@ -477,7 +573,11 @@ def standalone_sys_path() -> list[str]:
     """``sys.path`` entries holding jax and its dependencies (numpy, ml_dtypes, scipy,
     opt_einsum, flatbuffers), for a child process that must run the loader without
     ``maic_jax``: start it with ``python -I -S`` (no site hooks, hence no editable-install
-    path hook) and put these entries on its ``sys.path``."""
+    path hook) and put these entries on its ``sys.path``.
+
+    Returns:
+        The directories, without duplicates.
+    """
     import importlib.util
 
     paths: list[str] = []
@@ -495,7 +595,17 @@ def standalone_sys_path() -> list[str]:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    """``maic export``: write an exported controller into ``args.out``."""
+    """``maic export``: write an exported controller into ``args.out``.
+
+    Args:
+        args: the parsed options of :func:`add_cli`.
+
+    Returns:
+        The exit status, 0.
+
+    Raises:
+        ValueError: an unknown controller or bad options (the CLI prints one line).
+    """
     from maic_jax import controllers, precision
 
     precision.configure()
@@ -530,7 +640,14 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``export`` subcommand to the ``maic`` command line."""
+    """Add the ``export`` subcommand to the ``maic`` command line.
+
+    Args:
+        subparsers: the ``maic`` parser's subparsers.
+
+    Returns:
+        The ``export`` subparser.
+    """
     p = subparsers.add_parser(
         "export",
         help="serialise a controller (jax.export) to run without maic_jax",

@@ -59,7 +59,11 @@ def _version(v: str) -> tuple[int, ...]:
 
 
 def current_platform() -> str:
-    """The default backend as jax.export names platforms (cpu, cuda, rocm, tpu)."""
+    """The default backend as jax.export names platforms (cpu, cuda, rocm, tpu).
+
+    Returns:
+        ``"cpu"``, ``"cuda"``, ``"rocm"`` or ``"tpu"``.
+    """
     backend = jax.default_backend()
     if backend in ("gpu", "cuda", "rocm"):
         version = str(getattr(jax.devices()[0].client, "platform_version", "")).lower()
@@ -109,7 +113,14 @@ class Function:
         ]
 
     def check(self, args: Sequence[Any]) -> None:
-        """Refuse arguments whose count, shapes (one batch size ``b``) or dtypes differ."""
+        """Refuse arguments whose count, shapes (one batch size ``b``) or dtypes differ.
+
+        Args:
+            args: the flat input arrays of a call.
+
+        Raises:
+            ExportError: naming the input and what was expected.
+        """
         if len(args) != len(self._expect):
             raise ExportError(
                 f"{self.name}: got {len(args)} input arrays, expected {len(self.inputs)} "
@@ -204,7 +215,20 @@ class LoadedController:
         return state
 
     def init(self, obs: Mapping[str, Any], params: Sequence | None = None) -> tuple:
-        """Controller state for arms reading ``obs``."""
+        """Controller state for arms reading ``obs``.
+
+        Args:
+            obs: reading name -> (b, ...) array: ``q``, ``dq`` (rad, rad/s) and the controller's
+                senses.
+            params: the params as inputs (``--pass-params`` artifacts; default ``ctrl.params``);
+                None for baked params.
+
+        Returns:
+            The state: a tuple of arrays with the batch axis b, to pass back unchanged.
+
+        Raises:
+            ExportError: a missing or unexpected reading, or an input of the wrong shape or dtype.
+        """
         return tuple(self.functions["init"](*self._params(params), *self._fields("obs", obs)))
 
     def step(
@@ -214,7 +238,22 @@ class LoadedController:
         goal: Mapping[str, Any],
         params: Sequence | None = None,
     ) -> tuple[tuple, Any]:
-        """One control tick: ``(state, tau)``, tau (b, 7) Nm before the FCI."""
+        """One control tick: ``(state, tau)``, tau (b, 7) Nm before the FCI.
+
+        Args:
+            state: the state the last call returned.
+            obs: this tick's readings, name -> (b, ...) array.
+            goal: the goal, name -> (b, ...) array (``q`` rad [, ``ee``, ``image``]).
+            params: the params as inputs (``--pass-params`` artifacts; default ``ctrl.params``);
+                None for baked params.
+
+        Returns:
+            ``(state, tau)``: the new state and tau (b, 7) Nm.
+
+        Raises:
+            ExportError: a wrong state length, a missing or unexpected entry, or an input of the
+                wrong shape or dtype.
+        """
         out = self.functions["step"](
             *self._params(params),
             *self._state(state),
@@ -230,7 +269,21 @@ class LoadedController:
         goal: Mapping[str, Any],
         params: Sequence | None = None,
     ) -> tuple:
-        """The slow update, at the start of every block of ``slow_every`` ticks."""
+        """The slow update, at the start of every block of ``slow_every`` ticks.
+
+        Args:
+            state: the state the last call returned.
+            obs: this tick's readings (the new camera frame for an image controller).
+            goal: the goal.
+            params: the params as inputs (``--pass-params`` artifacts; default ``ctrl.params``);
+                None for baked params.
+
+        Returns:
+            The new state.
+
+        Raises:
+            ExportError: as :meth:`step`.
+        """
         return tuple(
             self.functions["slow_step"](
                 *self._params(params),
@@ -262,6 +315,20 @@ def load(
     ``platform``: where to run (default: jax's default backend). ``enable_x64``: turn on
     ``jax_enable_x64`` for a float64 artifact (otherwise such an artifact is refused when
     x64 is off, since jax would silently make its inputs float32).
+
+    Args:
+        path: the artifact directory (``metadata.json`` and the ``.jaxexport`` files).
+        platform: where to run (default: :func:`current_platform`).
+        enable_x64: turn on ``jax_enable_x64`` for a float64 artifact.
+
+    Returns:
+        The :class:`LoadedController`.
+
+    Raises:
+        ExportError: missing or malformed metadata, a jax version outside the artifact's window, a
+            platform it was not lowered for, a float64 artifact with x64 off and
+            ``enable_x64=False``, a file whose SHA-256 differs, or functions that differ from the
+            metadata.
     """
     path = Path(path)
     md_path = path / METADATA_FILE

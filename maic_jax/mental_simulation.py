@@ -1,7 +1,7 @@
 """Mental simulation with the MVAE (paper appendix "Mental simulation"): an imagined rollout.
 
-With no sensory data the belief moves only under the goal terms of the free energy,
-eq:up_z_vae_imagined::
+With no sensory data the belief moves only under the goal terms of the free energy (the
+paper's imagined latent update)::
 
     z' = - gamma grad_z [k_mu 1/2 P_mu |q_d - g_q(z)|^2 + k_v 1/2 sum_p Pi_d,p (x_vd - g_v(z))_p^2]
 
@@ -31,7 +31,7 @@ from maic_jax.types import Goal
 
 
 def imagined_priors(p: mv.Params) -> tuple[fe.Prior, ...]:
-    """The goal terms of eq:up_z_vae_imagined as free-energy priors on the belief {"z"}."""
+    """The goal terms of the imagined latent update as free-energy priors on the belief {"z"}."""
     g_q = lambda b: mvae.decode_joints(p.model, b["z"])  # noqa: E731
     priors = [fe.Prior("goal_q", lambda b, g: g.q - g_q(b), p.var_mu, p.k_mu)]
     if float(np.asarray(p.use_image)) > 0:

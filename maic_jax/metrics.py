@@ -38,6 +38,14 @@ def arm_metrics(acc: Mapping, flags: Mapping) -> dict[str, np.ndarray]:
 
     Keys ``f"{error}_{stat}_{phase}"`` (e.g. ``goal_rmse_steady``), NaN where a controller
     does not provide that error, and ``failed`` (bool).
+
+    Args:
+        acc: ``Result.acc``: error kind -> per-phase sums ``n``, ``sum``, ``sq``, ``absmax``, each
+            (A, 3).
+        flags: ``Result.flags``: ``n_bad_torque``, ``over_limit``, ``diverged``, each (A,).
+
+    Returns:
+        Metric name -> (A,) float64 values, and ``failed`` -> (A,) bool.
     """
     out: dict[str, np.ndarray] = {}
     for err in ERRORS:
@@ -66,7 +74,15 @@ def arm_metrics(acc: Mapping, flags: Mapping) -> dict[str, np.ndarray]:
 
 
 def aggregate(per_arm: Mapping[str, np.ndarray]) -> dict[str, float]:
-    """Mean of every metric over the arms that did not fail (NaN-free when any succeeded)."""
+    """Mean of every metric over the arms that did not fail (NaN-free when any succeeded).
+
+    Args:
+        per_arm: :func:`arm_metrics` of a batch.
+
+    Returns:
+        ``n_arms``, ``n_failed``, ``success_rate`` and the mean of every metric over the arms that
+        did not fail (NaN where none did).
+    """
     failed = np.asarray(per_arm["failed"], bool)
     ok = ~failed
     out: dict[str, float] = {
@@ -93,7 +109,18 @@ def table1_markdown(
     scenarios: Sequence[str],
     error: str = "goal",
 ) -> str:
-    """The layout of the paper's Table 1: phases x controllers rows, experiments x (RMSE, std)."""
+    """The layout of the paper's Table 1: phases x controllers rows, experiments x (RMSE, std).
+
+    Args:
+        results: controller -> scenario -> :func:`aggregate` metrics (``metrics.json``'s
+            ``results``).
+        controllers: the rows' controllers, in order.
+        scenarios: the columns' experiments, in order.
+        error: the error kind (a key of :data:`STATS`).
+
+    Returns:
+        The markdown table (a cell whose every arm failed reads ``failed``; a missing value ``-``).
+    """
     s1, s2 = STATS[error]
     head = "| phase | controller | " + " | ".join(f"{s} {s1} | {s} {s2}" for s in scenarios) + " |"
     sep = "|" + "---|" * (2 + 2 * len(scenarios))
@@ -120,7 +147,17 @@ def ablation_markdown(
     scenario: str = "vanilla",
 ) -> str:
     """The layout of the paper's Table 2: full-experiment RMSE and std, each model and its
-    ablation."""
+    ablation.
+
+    Args:
+        results: controller -> scenario -> :func:`aggregate` metrics (``metrics.json``'s
+            ``results``).
+        pairs: (model, ablation) controller names.
+        scenario: the experiment.
+
+    Returns:
+        The markdown table (controllers missing from ``results`` are left out).
+    """
     lines = ["| controller | RMSE [rad] | std [rad] |", "|---|---|---|"]
     for full, ablated in pairs:
         for c in (full, ablated):
@@ -132,6 +169,15 @@ def ablation_markdown(
 
 
 def failures_markdown(results: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
+    """The cells with failed arms, as a markdown table.
+
+    Args:
+        results: controller -> scenario -> :func:`aggregate` metrics (``metrics.json``'s
+            ``results``).
+
+    Returns:
+        The table, or one line saying that no arm failed.
+    """
     rows = [
         f"| {c} | {s} | {r['n_failed']} / {r['n_arms']} |"
         for c, per in results.items()
@@ -144,7 +190,14 @@ def failures_markdown(results: Mapping[str, Mapping[str, Mapping[str, float]]]) 
 
 
 def rows_csv(per_arm_rows: Sequence[Mapping[str, object]]) -> str:
-    """CSV text of per-arm rows (``controller``, ``scenario``, ``arm`` + metric columns)."""
+    """CSV text of per-arm rows (``controller``, ``scenario``, ``arm`` + metric columns).
+
+    Args:
+        per_arm_rows: :func:`per_arm_rows` of one or more cells.
+
+    Returns:
+        The CSV text with a header row (floats as ``%.6e``); empty for no rows.
+    """
     if not per_arm_rows:
         return ""
     buf = io.StringIO()
@@ -156,6 +209,16 @@ def rows_csv(per_arm_rows: Sequence[Mapping[str, object]]) -> str:
 
 
 def per_arm_rows(controller: str, scenario: str, per_arm: Mapping[str, np.ndarray]):
+    """One row per arm of a cell: ``controller``, ``scenario``, ``arm`` and every metric.
+
+    Args:
+        controller: the controller's name.
+        scenario: the experiment's name.
+        per_arm: :func:`arm_metrics` of the cell.
+
+    Returns:
+        A list of dicts, one per arm (``failed`` a bool, the metrics floats).
+    """
     n = np.asarray(per_arm["failed"]).size
     return [
         {"controller": controller, "scenario": scenario, "arm": i}
@@ -165,6 +228,15 @@ def per_arm_rows(controller: str, scenario: str, per_arm: Mapping[str, np.ndarra
 
 
 def to_json(obj) -> str:
+    """JSON text of ``obj`` with NaN and inf as null and numpy scalars as Python numbers.
+
+    Args:
+        obj: dicts, lists, tuples, numbers and strings.
+
+    Returns:
+        The JSON text, indented by 2.
+    """
+
     def clean(x):
         if isinstance(x, dict):
             return {k: clean(v) for k, v in x.items()}
@@ -181,6 +253,12 @@ def to_json(obj) -> str:
 
 def load_results(path: str | Path) -> dict[str, dict[str, dict[str, object]]]:
     """The ``results`` table of a ``metrics.json`` written by ``maic run`` or ``maic table``.
+
+    Args:
+        path: the ``metrics.json`` file.
+
+    Returns:
+        Its ``results``: controller -> scenario -> metric -> value.
 
     Raises:
         ValueError: the file is missing, not JSON, or holds no results table.
@@ -255,7 +333,15 @@ def compare_results(
 
 
 def comparison_markdown(rows: Sequence[Mapping[str, object]], rtol: float) -> str:
-    """:func:`compare_results` rows as a markdown table (one line per cell)."""
+    """:func:`compare_results` rows as a markdown table (one line per cell).
+
+    Args:
+        rows: :func:`compare_results` rows.
+        rtol: the tolerance they were compared with (shown in the header).
+
+    Returns:
+        The markdown table.
+    """
     lines = [
         f"| controller | scenario | failed arms before / after | max relative change | "
         f"metrics changed (> {rtol:g}) |",

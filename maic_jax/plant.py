@@ -73,7 +73,15 @@ class Disturbance(NamedTuple):
 
 
 def no_disturbance(n_pushes: int = 4, dtype=jnp.float32) -> Disturbance:
-    """A disturbance that changes nothing (the vanilla plant without friction)."""
+    """A disturbance that changes nothing (the vanilla plant without friction).
+
+    Args:
+        n_pushes: the number of (inactive) pushes, P: one per goal in the scenarios.
+        dtype: the float dtype of the fields.
+
+    Returns:
+        The :class:`Disturbance`: zeros, pushes on body 1 that never start.
+    """
     z = jnp.zeros((), dtype)
     return Disturbance(
         friction=z,
@@ -139,7 +147,14 @@ BAND_POINT_LINK7 = (0.0, 0.0, 0.05)
 
 
 def without_arm_limits(mj_model: mujoco.MjModel) -> mujoco.MjModel:
-    """A copy of ``mj_model`` whose seven arm joints are not limited (other joints are)."""
+    """A copy of ``mj_model`` whose seven arm joints are not limited (other joints are).
+
+    Args:
+        mj_model: a C model with the arm's ``joint1`` .. ``joint7``.
+
+    Returns:
+        The copy (the input is not changed).
+    """
     mj_model = copy.copy(mj_model)
     arm = [mj_model.joint(f"joint{i + 1}").id for i in range(panda.N_JOINTS)]
     mj_model.jnt_limited[arm] = 0
@@ -183,7 +198,18 @@ def make_plant(mj_model: mujoco.MjModel | None = None, **removed: object) -> Pla
 
 
 def init(plant: Plant, model: mjx.Model, q0: Float[Array, "7"], key: Array, dq0=None) -> PlantState:
-    """State at rest (or at ``dq0``) in joint configuration ``q0``; extra DOFs at zero."""
+    """State at rest (or at ``dq0``) in joint configuration ``q0``; extra DOFs at zero.
+
+    Args:
+        plant: the static plant.
+        model: the MJX model (its timestep's dtype is the state's).
+        q0: (7,) joint configuration, rad.
+        key: this arm's PRNG key (sensor noise).
+        dq0: (7,) joint velocities, rad/s (default: at rest).
+
+    Returns:
+        The :class:`PlantState` at tick 0, no flags set.
+    """
     dtype = model.opt.timestep.dtype
     qpos = jnp.zeros((plant.nq,), dtype).at[: panda.N_JOINTS].set(q0)
     qvel = jnp.zeros((plant.nv,), dtype)
@@ -204,7 +230,14 @@ def init(plant: Plant, model: mjx.Model, q0: Float[Array, "7"], key: Array, dq0=
 
 
 def friction_torque(dq: Float[Array, "7"]) -> Float[Array, "7"]:
-    """Gaz et al. friction torque (Nm) at joint velocity dq (zero at rest)."""
+    """Gaz et al. friction torque (Nm) at joint velocity dq (zero at rest).
+
+    Args:
+        dq: (7,) joint velocities, rad/s.
+
+    Returns:
+        (7,) friction torque, Nm.
+    """
     fi1, fi2, fi3 = (jnp.asarray(c, dq.dtype) for c in panda.FRICTION_FI)
     return fi1 / (1 + jnp.exp(-fi2 * (dq + fi3))) - fi1 / (1 + jnp.exp(-fi2 * fi3))
 
@@ -216,7 +249,14 @@ def _point_world(data: mjx.Data, body: int, local) -> Array:
 def band_force(plant: Plant, dist: Disturbance, data: mjx.Data):
     """Band: tension T = min(k max(L - L0, 0), T_max) along the segment a -> b.
 
-    Returns (xfrc (nbody, 6) on the two bodies, tension ()).
+    Args:
+        plant: the static plant (the band's bodies and attachment points).
+        dist: this arm's disturbance (``band_k``, ``band_rest``, ``band_max``; k = 0: no band).
+        data: the MJX data whose body poses place the band.
+
+    Returns:
+        ``(xfrc, tension)``: (nbody, 6) wrenches on the two bodies (force N, torque Nm, world
+        frame) and the () tension, N.
     """
     pa = _point_world(data, plant.band_body_a, plant.band_point_a)
     pb = _point_world(data, plant.band_body_b, plant.band_point_b)
@@ -233,7 +273,17 @@ def band_force(plant: Plant, dist: Disturbance, data: mjx.Data):
 
 
 def push_force(dist: Disturbance, t: Array, nbody: int, dtype) -> Array:
-    """Sum of the pushes active at time t as xfrc (nbody, 6); active iff t0 <= t < t1."""
+    """Sum of the pushes active at time t as xfrc (nbody, 6); active iff t0 <= t < t1.
+
+    Args:
+        dist: this arm's disturbance (``push_t0``, ``push_t1``, ``push_force``, ``push_body``).
+        t: () time, s.
+        nbody: the model's number of bodies.
+        dtype: the float dtype of the result.
+
+    Returns:
+        (nbody, 6) wrenches (force N, zero torque).
+    """
     active = (t >= dist.push_t0) & (t < dist.push_t1)
     forces = jnp.where(active[:, None], dist.push_force, 0.0).astype(dtype)
     onehot = jax.nn.one_hot(dist.push_body, nbody, dtype=dtype)  # (P, nbody)
@@ -324,6 +374,19 @@ def observe(dist: Disturbance, state: PlantState, senses: tuple[str, ...] = (), 
     ``"ee"``: flange position from the true joint angles (an external position sensor,
     not corrupted by the joint noise). ``"image"``: ``camera(q_true)`` (a callable that
     renders in the loop, see :mod:`maic_jax.senses.camera`).
+
+    Args:
+        dist: this arm's disturbance (``noise_std``, rad).
+        state: this arm's state (its tick and key seed the noise).
+        senses: the extra readings to make: ``"ee"``, ``"image"``.
+        camera: ``q -> (H, W)`` image, for the ``"image"`` sense.
+
+    Returns:
+        The :class:`~maic_jax.types.Obs`: q, dq (7,) rad, rad/s; ee (3,) m and image (H, W) when
+        asked for, else None.
+
+    Raises:
+        ValueError: the image sense without a camera.
     """
     n = panda.N_JOINTS
     q_true = state.data.qpos[:n]
@@ -341,13 +404,28 @@ def observe(dist: Disturbance, state: PlantState, senses: tuple[str, ...] = (), 
 
 
 def true_state(state: PlantState) -> tuple[Array, Array]:
-    """Noise-free (q, dq) of the arm."""
+    """Noise-free (q, dq) of the arm.
+
+    Args:
+        state: this arm's state.
+
+    Returns:
+        ``(q, dq)``, each (7,), rad and rad/s.
+    """
     n = panda.N_JOINTS
     return state.data.qpos[:n], state.data.qvel[:n]
 
 
 def gravity_torque(mj_model: mujoco.MjModel, q: np.ndarray) -> np.ndarray:
-    """Gravity torque of a C model at q (numpy; for tests and the C MuJoCo baseline)."""
+    """Gravity torque of a C model at q (numpy; for tests and the C MuJoCo baseline).
+
+    Args:
+        mj_model: the C model.
+        q: joint positions, rad (the first ``len(q)`` DOFs).
+
+    Returns:
+        (7,) the bias force of the arm's joints at rest (gravity), Nm.
+    """
     d = mujoco.MjData(mj_model)
     d.qpos[: len(q)] = q
     mujoco.mj_forward(mj_model, d)

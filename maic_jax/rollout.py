@@ -49,6 +49,7 @@ class Timing(NamedTuple):
 
     @property
     def n_logs(self) -> int:
+        """Log ticks of the protocol: ``n_steps // log_every``."""
         return self.n_steps // self.log_every
 
 
@@ -60,7 +61,21 @@ def timing(
     block: int = 1,
 ) -> Timing:
     """Ticks of a protocol; ``n_steps`` is rounded down to a multiple of the log period and
-    of ``block`` (a controller's slow period)."""
+    of ``block`` (a controller's slow period).
+
+    Args:
+        sc: the scenario (its hold and transient).
+        dt: the control tick, s.
+        duration_s: the protocol's length, s (default: the scenario's, ``hold_s`` per goal).
+        log_every: ticks between log rows (10: 100 Hz).
+        block: the controller's slow period in ticks (``slow_every``; 0 or 1: none).
+
+    Returns:
+        The :class:`Timing`.
+
+    Raises:
+        ValueError: a duration that is not a positive number, or ``log_every < 1``.
+    """
     duration_s = sc.duration_s if duration_s is None else duration_s
     if not (np.isfinite(duration_s) and duration_s > 0):
         raise ValueError(f"duration must be a positive number of seconds, got {duration_s}")
@@ -80,7 +95,22 @@ def timing(
 def make_goals(
     sc: scen.Scenario, senses: tuple[str, ...], dtype, camera: Callable | None = None
 ) -> Goal:
-    """The scenario's goals as a Goal pytree with a leading goal axis (G, ...)."""
+    """The scenario's goals as a Goal pytree with a leading goal axis (G, ...).
+
+    Args:
+        sc: the scenario.
+        senses: the controller's senses: ``"ee"`` adds the goals' flange positions, ``"image"``
+            their camera images.
+        dtype: the float dtype.
+        camera: ``q -> (H, W)`` image, for the image sense.
+
+    Returns:
+        The :class:`~maic_jax.types.Goal`: q (G, 7) rad; ee (G, 3) m and image (G, H, W) when asked
+        for.
+
+    Raises:
+        ValueError: the image sense without a camera.
+    """
     q = jnp.asarray(sc.goals_array, dtype)
     ee = jax.vmap(kinematics.flange_position)(q) if "ee" in senses else None
     image = None
@@ -311,7 +341,21 @@ def initial_carry(
     camera: Callable[[Array], Array] | None = None,
 ) -> Carry:
     """One arm's state at t = 0: plant at ``q0``, the controller's ``init`` on its first
-    readings (and first camera frame), zero error sums."""
+    readings (and first camera frame), zero error sums.
+
+    Args:
+        plant: the static plant.
+        controller: the controller.
+        params: its params.
+        dist: this arm's disturbance.
+        key: this arm's PRNG key (sensor noise).
+        model: the MJX model.
+        q0: (7,) start configuration, rad.
+        camera: ``q -> (H, W)`` image, for a controller with the image sense.
+
+    Returns:
+        The :class:`Carry` at t = 0.
+    """
     dtype = model.opt.timestep.dtype
     wants_image = "image" in controller.senses
     tick_senses = tuple(s for s in controller.senses if s != "image")
@@ -480,14 +524,26 @@ def make_runner(
 
 def fold_model_default() -> bool:
     """Whether the plant's model runs folded into a compiled rollout by default: on a CPU
-    backend (7% faster), not on a GPU (10% slower on an H100; ``bench/loop_overhead.py``)."""
+    backend (7% faster), not on a GPU (10% slower on an H100; ``bench/loop_overhead.py``).
+
+    Returns:
+        True on a CPU backend, False otherwise.
+    """
     return jax.default_backend() == "cpu"
 
 
 def model_arg(plant: plant_lib.Plant, fold: bool | None = None) -> Any:
     """The runner's ``model`` argument that runs ``plant.model``: None (folded in as
     constants) where ``fold``, else the model itself (passed as an argument); ``fold=None``
-    takes :func:`fold_model_default`."""
+    takes :func:`fold_model_default`.
+
+    Args:
+        plant: the plant.
+        fold: fold the model into the program (None: :func:`fold_model_default`).
+
+    Returns:
+        None or ``plant.model``.
+    """
     if fold is None:
         fold = fold_model_default()
     return None if fold else plant.model
@@ -506,7 +562,23 @@ def run(
     camera: Callable | None = None,
     plant: plant_lib.Plant | None = None,
 ):
-    """Convenience: run ``n_arms`` arms of one scenario (seeded) and return a Result."""
+    """Convenience: run ``n_arms`` arms of one scenario (seeded) and return a Result.
+
+    Args:
+        controller: the controller.
+        sc: the scenario.
+        params: the controller's params (default: its ``default_params()``), validated.
+        n_arms: arms, each with its own seeded disturbance and sensor noise.
+        seed: the seed of the arms' keys.
+        duration_s: the protocol's length, s (default: the scenario's).
+        log_every: ticks between log rows.
+        log: record log rows.
+        camera: ``q -> (H, W)`` image, for a controller with the image sense.
+        plant: the plant (default: :func:`maic_jax.scenarios.build_plant` of ``sc``).
+
+    Returns:
+        The batched :class:`Result` (arm axis first): error sums, flags, logs.
+    """
     plant = scen.build_plant(sc) if plant is None else plant
     dtype = plant.model.opt.timestep.dtype
     params = controller.default_params() if params is None else params

@@ -64,6 +64,21 @@ class Pushes(NamedTuple):
 
 
 class Scenario(NamedTuple):
+    """One experiment: goals, timing and disturbance settings (Python numbers, static).
+
+    Attributes:
+        name: the experiment's name.
+        goals: the joint goals (rad), reached in sequence, each held ``hold_s``.
+        start: the start configuration (rad).
+        hold_s: seconds each goal is held.
+        transient_s: the first seconds of each hold that count as the transient phase.
+        friction: Gaz et al. joint friction on.
+        bottle: the payload on link 5 (``inertial``), or None.
+        band: the elastic band (``constraint``), or None.
+        pushes: the pushes (``human``), or None.
+        noise_var: variance of the joint-position reading noise, rad^2 per sample.
+    """
+
     name: str
     goals: tuple[tuple[float, ...], ...] = tuple(map(tuple, panda.GOALS))
     start: tuple[float, ...] = tuple(panda.HOME)
@@ -84,7 +99,11 @@ class Scenario(NamedTuple):
         return np.asarray(self.goals, dtype=float)
 
     def push_windows(self) -> np.ndarray:
-        """(n_goals, 2) absolute push windows (s); empty when no pushes."""
+        """(n_goals, 2) absolute push windows (s); empty when no pushes.
+
+        Returns:
+            (n_goals, 2) start and end of each goal's push window, s.
+        """
         if self.pushes is None:
             return np.zeros((0, 2))
         k = np.arange(len(self.goals))[:, None]
@@ -105,7 +124,18 @@ SCENARIO_IDS = {name: i for i, name in enumerate(SCENARIOS)}
 
 
 def get(name: str, **overrides) -> Scenario:
-    """A scenario by name, with fields overridden (e.g. ``hold_s=5``)."""
+    """A scenario by name, with fields overridden (e.g. ``hold_s=5``).
+
+    Args:
+        name: a key of :data:`SCENARIOS`.
+        **overrides: Scenario fields to replace.
+
+    Returns:
+        The validated Scenario.
+
+    Raises:
+        ValueError: an unknown name or invalid fields (:func:`validate`).
+    """
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
     sc = SCENARIOS[name]._replace(**overrides)
@@ -114,11 +144,27 @@ def get(name: str, **overrides) -> Scenario:
 
 
 def quick(sc: Scenario) -> Scenario:
-    """The short protocol of ``--quick``: each goal held 5 s (transient 0-2.5 s)."""
+    """The short protocol of ``--quick``: each goal held 5 s (transient 0-2.5 s).
+
+    Args:
+        sc: a scenario.
+
+    Returns:
+        ``sc`` with ``hold_s = 5`` and ``transient_s = 2.5``.
+    """
     return sc._replace(hold_s=5.0, transient_s=2.5)
 
 
 def validate(sc: Scenario) -> None:
+    """Reject goals or a start outside the joint ranges, a bad hold or transient, or a
+    negative noise variance.
+
+    Args:
+        sc: the scenario.
+
+    Raises:
+        ValueError: naming the field and the value.
+    """
     panda.check_joint_goal(np.asarray(sc.goals), f"goals of scenario {sc.name}")
     panda.check_joint_goal(np.asarray(sc.start), f"start of scenario {sc.name}")
     if not (np.isfinite(sc.hold_s) and sc.hold_s > 0):
@@ -165,7 +211,14 @@ def _add_bottle(spec: mujoco.MjSpec, b: Bottle) -> None:
 
 
 def build_mj_model(sc: Scenario) -> mujoco.MjModel:
-    """The C model of a scenario (the bare Panda unless it carries a bottle)."""
+    """The C model of a scenario (the bare Panda unless it carries a bottle).
+
+    Args:
+        sc: the scenario.
+
+    Returns:
+        The compiled C model (the bundled Panda, plus the bottle for ``inertial``).
+    """
     if sc.bottle is None:
         return panda.mj_model()
     spec = panda.mj_spec()
@@ -174,14 +227,33 @@ def build_mj_model(sc: Scenario) -> mujoco.MjModel:
 
 
 def build_plant(sc: Scenario, **removed: object) -> plant_lib.Plant:
-    """The plant of a scenario (:func:`maic_jax.plant.make_plant` of its C model)."""
+    """The plant of a scenario (:func:`maic_jax.plant.make_plant` of its C model).
+
+    Args:
+        sc: the scenario.
+        **removed: former plant options, refused with a TypeError that names them.
+
+    Returns:
+        The :class:`~maic_jax.plant.Plant`.
+    """
     return plant_lib.make_plant(build_mj_model(sc), **removed)
 
 
 def sample_disturbance(
     sc: Scenario, plant: plant_lib.Plant, key: jax.Array, dtype=jnp.float32
 ) -> plant_lib.Disturbance:
-    """Per-arm disturbance parameters for scenario ``sc`` (pushes drawn from ``key``)."""
+    """Per-arm disturbance parameters for scenario ``sc`` (pushes drawn from ``key``).
+
+    Args:
+        sc: the scenario.
+        plant: its plant (body ids of the pushed links).
+        key: this arm's PRNG key for the pushes.
+        dtype: the float dtype of the fields.
+
+    Returns:
+        The arm's :class:`~maic_jax.plant.Disturbance` (one push slot per goal; vmap over keys for a
+        batch).
+    """
     n_goals = len(sc.goals)
     dist = plant_lib.no_disturbance(n_goals, dtype)
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
@@ -232,6 +304,14 @@ def randomize_model(
     The robot's gravity compensation stays that of the nominal masses: ``gravcomp`` of an
     arm body becomes nominal / actual mass, so the compensated force is the nominal one.
     Use with ``jax.vmap(randomize_model, in_axes=(None, 0))`` and :func:`model_in_axes`.
+
+    Args:
+        model: the nominal MJX model.
+        key: the PRNG key of this draw.
+        mismatch: the relative spreads (default :class:`ModelMismatch`).
+
+    Returns:
+        The model with arm masses, inertias, ``gravcomp`` and armature replaced.
     """
     mismatch = ModelMismatch() if mismatch is None else mismatch
     k_m, k_a = jax.random.split(key)
@@ -256,7 +336,15 @@ def randomize_model(
 
 
 def model_in_axes(model: mjx.Model) -> mjx.Model:
-    """``in_axes`` for a model batched by :func:`randomize_model` (batched fields 0)."""
+    """``in_axes`` for a model batched by :func:`randomize_model` (batched fields 0).
+
+    Args:
+        model: the MJX model (its structure).
+
+    Returns:
+        A model-shaped pytree: 0 on ``body_mass``, ``body_inertia``, ``body_gravcomp``,
+        ``dof_armature``, None elsewhere.
+    """
     axes = jax.tree.map(lambda _: None, model)
     return axes.tree_replace(
         {"body_mass": 0, "body_inertia": 0, "body_gravcomp": 0, "dof_armature": 0}

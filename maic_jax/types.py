@@ -87,6 +87,15 @@ class Controller(NamedTuple):
 
 
 def no_readout(params: PyTree, state: PyTree, obs: Obs) -> dict[str, Array]:
-    """Readout of a controller with no belief."""
+    """Readout of a controller with no belief.
+
+    Args:
+        params: the params (unused).
+        state: the state (unused).
+        obs: the readings (unused).
+
+    Returns:
+        An empty dict: nothing to add to the metrics.
+    """
     del params, state, obs
     return {}

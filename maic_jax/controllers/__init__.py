@@ -57,12 +57,22 @@ def register(name: str, factory: Callable[[], Controller], *args: object) -> Non
 
 
 def names() -> list[str]:
-    """The registered names."""
+    """The registered names.
+
+    Returns:
+        The registered names, in registration order.
+    """
     return list(REGISTRY)
 
 
 def get(name: str) -> Controller:
     """The controller registered under ``name``.
+
+    Args:
+        name: a registered name (:func:`names`).
+
+    Returns:
+        The Controller, with ``name`` as its name.
 
     Raises:
         ValueError: ``name`` is not registered (the message lists the choices).

@@ -3,15 +3,15 @@
 Generative model, written once as a free energy (:mod:`maic_jax.free_energy`):
 
 - belief ``mu_tilde = [mu, mu', mu'']`` of the joint state, shape (3, 7) (n_d = 2);
-- modalities (eq:g_mu): joint positions ``g_q = mu`` (Sigma_q = ``var_q``) and
+- modalities: joint positions ``g_q = mu`` (Sigma_q = ``var_q``) and
   velocities ``g_dq = mu'`` (Sigma_dq = ``var_dq``), both acting with dx/da = I;
 - prior dynamics ``f(mu) = mu_d - mu`` (the goal attracts the belief), orders 0 and 1 with
   Sigma_mu = ``var_mu``, Sigma_mu' = ``var_dmu``; every rate k_m = ``k_mu``.
 
 So ``F = 1/2 [P_q eps_q^2 + P_dq eps_dq^2 + P_mu eps_mu^2 + P_mu' eps_mu'^2] + const``,
 eps_q = q - mu, eps_dq = dq - mu', eps_mu = mu' + mu - mu_d, eps_mu' = mu'' + mu'. The laws
-follow by autodiff (the tests check them against the hand-derived eq:up_me_gp (without the
-ee term), eq:mu'_GP, eq:mu''_GP, eq:fin_action_gp and Pezzato's published code)::
+follow by autodiff (the tests check them against the hand-derived laws of the MAIC paper's
+MAIC-GP (without the ee term) and Pezzato's published code)::
 
     mu_tilde <- mu_tilde + dt (D mu_tilde - k_mu grad_mu_tilde F)      beliefs first,
     tau      <- tau - dt k_a (P_q (q - mu) + P_dq (dq - mu'))          then the action,
@@ -108,23 +108,58 @@ DEFAULT_PRESET = "pezzato"
 
 
 def validate_params(p: Params) -> Params:
-    """Reject non-finite parameters, variances <= 0 and non-positive rates or step."""
+    """Reject non-finite parameters, variances <= 0 and non-positive rates or step.
+
+    Args:
+        p: the AIC params.
+
+    Returns:
+        ``p`` unchanged.
+
+    Raises:
+        ValueError: a parameter is out of range or of the wrong shape; the message names the
+            controller and the parameter.
+    """
     check_fields("aic", p, positive=Params._fields, shapes=JOINT_SHAPES)
     return p
 
 
 def make_params(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Params:
-    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated."""
+    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated.
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: fields replaced after the preset (scalars or per-joint (7,) values).
+
+    Returns:
+        The validated Params.
+
+    Raises:
+        ValueError: an unknown preset or field, or a value :func:`validate_params` rejects.
+    """
     return validate_params(from_preset("aic", Params, PRESETS, preset, overrides))
 
 
 def default_params() -> Params:
-    """Pezzato et al.'s published real-robot values (the default, see module docstring)."""
+    """Pezzato et al.'s published real-robot values (the default, see module docstring).
+
+    Returns:
+        The ``"pezzato"`` Params.
+    """
     return make_params(DEFAULT_PRESET)
 
 
 def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]]:
-    """The AIC's generative model as free-energy terms (joints only)."""
+    """The AIC's generative model as free-energy terms (joints only).
+
+    Args:
+        params: the AIC params.
+
+    Returns:
+        ``(modalities, priors)``: the q and dq :class:`~maic_jax.free_energy.Modality` terms (g_q =
+        mu, g_dq = mu', both with dx/da = I) and the two prior-dynamics terms of f(mu) = goal.q -
+        mu, every rate ``k_mu``.
+    """
     k = params.k_mu
     modalities = (
         fe.Modality("q", lambda b: b[0], params.var_q, rate=k, k_a=params.k_a, dx_da=fe.IDENTITY),
@@ -138,13 +173,29 @@ def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]
 
 def free_energy_model(params: Params, state: State) -> fe.Terms:
     """:func:`model` in the protocol of ``Controller.free_energy_model`` (the AIC's terms do
-    not depend on the state)."""
+    not depend on the state).
+
+    Args:
+        params: the params.
+        state: the State (unused: the terms do not depend on it).
+
+    Returns:
+        ``(modalities, priors)``, the terms of :func:`model`.
+    """
     del state
     return model(params)
 
 
 def init(params: Params, obs: Obs) -> State:
-    """mu = q, mu' = dq, mu'' = 0, tau = 0."""
+    """mu = q, mu' = dq, mu'' = 0, tau = 0.
+
+    Args:
+        params: the params.
+        obs: the first readings of one arm: q, dq (7,) rad, rad/s.
+
+    Returns:
+        The controller's State at the first readings.
+    """
     del params
     mu = jnp.stack([obs.q, obs.dq, jnp.zeros_like(obs.q)])
     return State(mu=mu, tau=jnp.zeros_like(obs.q), n_bad=jnp.zeros((), jnp.int32))
@@ -155,13 +206,31 @@ def all_finite(*arrays: Array) -> Array:
 
     One reduction over the arrays concatenated, so XLA emits one kernel where a sum of
     per-array reductions gave one each; on the CPU each kernel of a small step costs up to
-    a microsecond of the call."""
+    a microsecond of the call.
+
+    Args:
+        *arrays: arrays of any shapes.
+
+    Returns:
+        A () bool array, True when every element of every array is finite.
+    """
     flat = jnp.concatenate([jnp.ravel(a) for a in arrays])
     return jnp.isfinite(jnp.sum(flat * 0))
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
-    """One control tick: beliefs, then action with the updated beliefs (forward Euler)."""
+    """One control tick: beliefs, then action with the updated beliefs (forward Euler).
+
+    Args:
+        params: the params.
+        state: the State of the previous tick.
+        obs: this tick's readings of one arm.
+        goal: this tick's goal (``goal.q`` (7,) rad).
+
+    Returns:
+        ``(state, tau)``: the new State and the commanded torque tau (7,) Nm, before the FCI
+        (finite, within ``panda.TAU_MAX``).
+    """
     good = all_finite(obs.q, obs.dq)
     # a bad tick's readings are replaced by the belief, so every value stays finite
     x = {"q": jnp.where(good, obs.q, state.mu[0]), "dq": jnp.where(good, obs.dq, state.mu[1])}
@@ -174,6 +243,19 @@ def flow_step(params, state: State, x: dict, goal: Goal, modalities, priors, goo
 
     ``x`` holds finite readings; ``good`` says whether they were the real ones. A tick whose
     readings or result are not finite holds the last belief and torque and is counted.
+
+    Args:
+        params: the params (``dt``, the Euler step in s).
+        state: the State of the previous tick.
+        x: finite readings by modality name (``q``, ``dq`` (7,) and any others the modalities read).
+        goal: the goal.
+        modalities: the sensory terms.
+        priors: the prior terms.
+        good: () bool, whether ``x`` holds the real readings.
+
+    Returns:
+        ``(state, tau)``: the new State (mu (3, 7), tau, n_bad) and tau (7,) Nm, clipped to
+        ``panda.TAU_MAX``.
     """
     b = tuple(state.mu)  # the orders as a tuple: see free_energy's note on speed
     b_dot = fe.belief_flow(b, x, goal, modalities, priors)
@@ -190,6 +272,16 @@ def flow_step(params, state: State, x: dict, goal: Goal, modalities, priors, goo
 
 
 def readout(params: Params, state: State, obs: Obs) -> dict[str, Array]:
+    """The joint belief, for the perception error.
+
+    Args:
+        params: the params.
+        state: the controller's State.
+        obs: the readings (unused).
+
+    Returns:
+        ``{"mu_q": (7,)}``, the joint belief mu in rad (the perception error's input).
+    """
     del params, obs
     return {"mu_q": state.mu[0]}
 
@@ -201,5 +293,14 @@ _FACTORY = PresetFactory(_TEMPLATE, PRESETS, Params._fields, make_params, DEFAUL
 
 def controller(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Controller:
     """The AIC (``aic``) at a preset of :data:`PRESETS`, fields overridden
-    (:class:`~maic_jax.controllers.validation.PresetFactory`)."""
+    (:class:`~maic_jax.controllers.validation.PresetFactory`).
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: Params fields replaced after the preset.
+
+    Returns:
+        The Controller; equal requests return the same object, so compiled runners cached on it are
+        reused.
+    """
     return _FACTORY(preset, **overrides)

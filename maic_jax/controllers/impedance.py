@@ -36,6 +36,15 @@ FRANKA_D = (50.0, 50.0, 50.0, 20.0, 20.0, 20.0, 10.0)
 
 
 class Params(NamedTuple):
+    """IC parameters.
+
+    Attributes:
+        K: (7,) stiffness, Nm/rad.
+        D: (7,) damping, Nm s/rad.
+        ref_omega: () natural frequency of the reference filter, rad/s.
+        dt: () Euler step of the filter, s.
+    """
+
     K: Array  # (7,) Nm/rad
     D: Array  # (7,) Nm s/rad
     ref_omega: Array  # () rad/s, reference filter bandwidth
@@ -43,6 +52,8 @@ class Params(NamedTuple):
 
 
 class State(NamedTuple):
+    """The smoothed reference: q_ref (7,) rad and dq_ref (7,) rad/s."""
+
     q_ref: Float[Array, "7"]
     dq_ref: Float[Array, "7"]
 
@@ -54,27 +65,74 @@ DEFAULT_PRESET = "franka"
 
 
 def make_params(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Params:
-    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated."""
+    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated.
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: fields replaced after the preset (scalars or per-joint (7,) values).
+
+    Returns:
+        The validated Params.
+
+    Raises:
+        ValueError: an unknown preset or field, or a value :func:`validate_params` rejects.
+    """
     return validate_params(from_preset("ic", Params, PRESETS, preset, overrides))
 
 
 def default_params() -> Params:
-    """The franka_ros joint impedance gains (``"franka"``)."""
+    """The franka_ros joint impedance gains (``"franka"``).
+
+    Returns:
+        The ``"franka"`` Params.
+    """
     return make_params(DEFAULT_PRESET)
 
 
 def validate_params(p: Params) -> Params:
-    """Reject non-finite parameters and gains, bandwidth or step <= 0."""
+    """Reject non-finite parameters and gains, bandwidth or step <= 0.
+
+    Args:
+        p: the IC params.
+
+    Returns:
+        ``p`` unchanged.
+
+    Raises:
+        ValueError: a parameter is out of range or of the wrong shape; the message names the
+            controller and the parameter.
+    """
     check_fields("ic", p, positive=Params._fields)
     return p
 
 
 def init(params: Params, obs: Obs) -> State:
+    """The reference starts at the measured joints, at rest: q_ref = q, dq_ref = 0.
+
+    Args:
+        params: the params (unused).
+        obs: the first readings of one arm: q (7,) rad.
+
+    Returns:
+        The State (q_ref, dq_ref).
+    """
     del params
     return State(q_ref=obs.q, dq_ref=jnp.zeros_like(obs.q))
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
+    """One tick: the reference filter, then tau = K (q_ref - q) - D dq + C(q, dq) dq.
+
+    Args:
+        params: the params.
+        state: the reference (q_ref, dq_ref) of the previous tick.
+        obs: this tick's readings of one arm (q, dq).
+        goal: this tick's goal (``goal.q`` (7,) rad).
+
+    Returns:
+        ``(state, tau)``: the moved reference and the torque tau (7,) Nm, before the FCI (gravity
+        comes from the plant).
+    """
     w, dt = params.ref_omega, params.dt
     # critically damped reference filter: ddq_ref = w^2 (q_goal - q_ref) - 2 w dq_ref
     ddq_ref = w**2 * (goal.q - state.q_ref) - 2 * w * state.dq_ref
@@ -85,6 +143,16 @@ def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Arr
 
 
 def readout(params: Params, state: State, obs: Obs) -> dict:
+    """The reference position (the IC has no belief).
+
+    Args:
+        params: the params (unused).
+        state: the State.
+        obs: the readings (unused).
+
+    Returns:
+        ``{"q_ref": (7,)}`` rad.
+    """
     del params, obs
     return {"q_ref": state.q_ref}
 
@@ -95,5 +163,14 @@ _FACTORY = PresetFactory(_TEMPLATE, PRESETS, Params._fields, make_params, DEFAUL
 
 def controller(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Controller:
     """Joint impedance control (``ic``) at a preset of :data:`PRESETS` (``"franka"``), fields
-    overridden (:class:`~maic_jax.controllers.validation.PresetFactory`)."""
+    overridden (:class:`~maic_jax.controllers.validation.PresetFactory`).
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: Params fields replaced after the preset.
+
+    Returns:
+        The Controller; equal requests return the same object, so compiled runners cached on it are
+        reused.
+    """
     return _FACTORY(preset, **overrides)

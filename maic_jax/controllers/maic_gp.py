@@ -2,7 +2,7 @@
 
 The AIC's generative model (:mod:`maic_jax.controllers.aic`) plus one more sensory
 modality, the end-effector position read by an external sensor, predicted by the learned
-GP ``g_ee(mu)`` (:mod:`maic_jax.senses.gp`, eq:g_ee). One free energy
+GP ``g_ee(mu)`` (:mod:`maic_jax.senses.gp`, the GP's posterior mean). One free energy
 (:mod:`maic_jax.free_energy`), readings x = {q, dq, ee}, belief mu_tilde = [mu, mu', mu'']::
 
     F = 1/2 P_q |q - mu|^2 + 1/2 P_dq |dq - mu'|^2 + 1/2 P_ee |ee - g_ee(mu)|^2     senses
@@ -11,9 +11,9 @@ GP ``g_ee(mu)`` (:mod:`maic_jax.senses.gp`, eq:g_ee). One free energy
 
 Belief flow = ``free_energy.belief_flow`` (autodiff through the GP), which is::
 
-    d mu/dt   = mu'  + k_mu P_q eps_q + k_ee P_ee J^T eps_ee - k_mu P_mu eps_mu  (eq:up_me_gp)
-    d mu'/dt  = mu'' + k_mu P_dq eps_dq - k_mu P_mu eps_mu - k_mu P_mu' eps_mu'  (eq:mu'_GP)
-    d mu''/dt = - k_mu P_mu' eps_mu'                                             (eq:mu''_GP)
+    d mu/dt   = mu'  + k_mu P_q eps_q + k_ee P_ee J^T eps_ee - k_mu P_mu eps_mu
+    d mu'/dt  = mu'' + k_mu P_dq eps_dq - k_mu P_mu eps_mu - k_mu P_mu' eps_mu'
+    d mu''/dt = - k_mu P_mu' eps_mu'
     eps_q = q - mu, eps_dq = dq - mu', eps_ee = ee - g_ee(mu),
     eps_mu = mu' + mu - q_d, eps_mu' = mu'' + mu',   J = d g_ee / d mu (3, 7)
 
@@ -21,7 +21,7 @@ Action = ``free_energy.action_flow`` with dx/da = I for the joints (sign only, a
 after Pezzato et al.) and dx_ee/da = J for the end effector (the paper's "partial_a ee
 times dg_ee/dmu", identity for partial_a ee)::
 
-    d tau/dt = -k_a (P_q eps_q + P_dq eps_dq + J^T P_ee eps_ee)                  (eq:fin_action_gp)
+    d tau/dt = -k_a (P_q eps_q + P_dq eps_dq + J^T P_ee eps_ee)
 
 Forward Euler, beliefs first, then the action with the updated beliefs (the AIC's order);
 tau clipped to ``panda.TAU_MAX``. The tests check these laws against the hand-derived ones
@@ -108,7 +108,18 @@ _SCALARS = tuple(f for f in Params._fields if f != "gp")
 
 
 def validate_params(p: Params) -> Params:
-    """Reject non-finite or out-of-range parameters and a malformed GP."""
+    """Reject non-finite or out-of-range parameters and a malformed GP.
+
+    Args:
+        p: the MAIC-GP params.
+
+    Returns:
+        ``p`` unchanged.
+
+    Raises:
+        ValueError: a parameter is out of range or of the wrong shape; the message names the
+            controller and the parameter.
+    """
     check_fields(
         "maic-gp",
         p,
@@ -135,7 +146,19 @@ def make_params(
     preset: str = DEFAULT_PRESET, gp: gp_lib.GP | None = None, **overrides: ArrayLike
 ) -> Params:
     """Params of a named preset with fields overridden; ``gp`` defaults to
-    :func:`maic_jax.senses.gp.load_default` (trained GP, else the cached small default)."""
+    :func:`maic_jax.senses.gp.load_default` (trained GP, else the cached small default).
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        gp: the end-effector GP (default: :func:`maic_jax.senses.gp.load_default`).
+        **overrides: fields replaced after the preset.
+
+    Returns:
+        The validated Params.
+
+    Raises:
+        ValueError: an unknown preset or field, or a value :func:`validate_params` rejects.
+    """
     check_preset("maic-gp", preset, PRESETS, overrides, _SCALARS)
     gp = gp_lib.load_default() if gp is None else gp
     values = {**PRESETS[preset], **overrides}
@@ -143,22 +166,47 @@ def make_params(
 
 
 def default_params() -> Params:
-    """The paper's MAIC-GP values with the authors' k_a (``"maic-code"``), default GP."""
+    """The paper's MAIC-GP values with the authors' k_a (``"maic-code"``), default GP.
+
+    Returns:
+        The ``"maic-code"`` Params with the default GP.
+    """
     return make_params(DEFAULT_PRESET)
 
 
 def ablated_params() -> Params:
-    """MAIC-GP without the end-effector sense (``use_ee = 0``): the paper's ablation."""
+    """MAIC-GP without the end-effector sense (``use_ee = 0``): the paper's ablation.
+
+    Returns:
+        The ``"ablated"`` Params (``use_ee = 0``) with the default GP.
+    """
     return make_params("ablated")
 
 
 def g_ee(params: Params, mu: Float[Array, "7"]) -> Float[Array, "3"]:
-    """The end-effector generative model g_ee(mu) (eq:g_ee)."""
+    """The end-effector generative model g_ee(mu): the GP's posterior mean.
+
+    Args:
+        params: the params (``params.gp``).
+        mu: (7,) joint belief, rad.
+
+    Returns:
+        (3,) the predicted flange position, m.
+    """
     return gp_lib.predict(params.gp, mu)
 
 
 def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]]:
-    """MAIC-GP's generative model as free-energy terms (joints + end effector)."""
+    """MAIC-GP's generative model as free-energy terms (joints + end effector).
+
+    Args:
+        params: the MAIC-GP params.
+
+    Returns:
+        ``(modalities, priors)``: the AIC's q and dq modalities, the ee modality g_ee(mu) (rate
+        ``use_ee k_ee``, action gain ``use_ee k_a``, dx/da = J a through the GP) and the AIC's two
+        prior-dynamics terms.
+    """
     k, w = params.k_mu, params.use_ee
 
     def ee_dx_da(b, a):
@@ -185,7 +233,15 @@ def model(params: Params) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]
 
 def free_energy_model(params: Params, state: State) -> fe.Terms:
     """:func:`model` in the protocol of ``Controller.free_energy_model`` (no state
-    dependence)."""
+    dependence).
+
+    Args:
+        params: the params.
+        state: the State (unused).
+
+    Returns:
+        ``(modalities, priors)``, the terms of :func:`model`.
+    """
     del state
     return model(params)
 
@@ -195,7 +251,21 @@ init = aic.init
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
-    """One control tick: beliefs, then action with the updated beliefs (forward Euler)."""
+    """One control tick: beliefs, then action with the updated beliefs (forward Euler).
+
+    Args:
+        params: the params.
+        state: the State of the previous tick.
+        obs: this tick's readings of one arm, with ``obs.ee`` (3,) m.
+        goal: this tick's goal (``goal.q`` (7,) rad).
+
+    Returns:
+        ``(state, tau)``: the new State and the commanded torque tau (7,) Nm, before the FCI
+        (finite, within ``panda.TAU_MAX``).
+
+    Raises:
+        ValueError: ``obs.ee`` is None (the rollout must read the ee sense).
+    """
     if obs.ee is None:
         raise ValueError("maic-gp needs the end-effector reading: observe with senses ('ee',)")
     good = all_finite(obs.q, obs.dq, obs.ee)
@@ -211,7 +281,17 @@ def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Arr
 
 
 def readout(params: Params, state: State, obs: Obs) -> dict[str, Array]:
-    """Joint belief and the predicted end-effector position g_ee(mu)."""
+    """Joint belief and the predicted end-effector position g_ee(mu).
+
+    Args:
+        params: the params.
+        state: the State.
+        obs: the readings (unused).
+
+    Returns:
+        ``{"mu_q": (7,) rad, "ee": (3,) m}``: the joint belief and g_ee(mu), the end-effector
+        reconstruction error's input.
+    """
     del obs
     return {"mu_q": state.mu[0], "ee": g_ee(params, state.mu[0])}
 
@@ -225,5 +305,14 @@ _FACTORY.add_variant("ablated", ablated_params, name="maic-gp-ablated")
 def controller(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Controller:
     """MAIC-GP (``maic-gp``; ``maic-gp-ablated`` for the preset ``"ablated"``), fields
     overridden; ``gp`` replaces the default GP (:func:`maic_jax.senses.gp.load_default`, read
-    when params are made). See :class:`~maic_jax.controllers.validation.PresetFactory`."""
+    when params are made). See :class:`~maic_jax.controllers.validation.PresetFactory`.
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: Params fields replaced after the preset.
+
+    Returns:
+        The Controller; equal requests return the same object, so compiled runners cached on it are
+        reused.
+    """
     return _FACTORY(preset, **overrides)

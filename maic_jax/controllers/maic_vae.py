@@ -1,19 +1,19 @@
 """MAIC-VAE (paper section "MAIC-VAE"), registered as ``maic-vae`` and ``maic-vae-ablated``.
 
-Belief: the MVAE's shared latent ``z`` (L,) with ``mu = g_q(z)`` (eq:g_q_vae), plus the
+Belief: the MVAE's shared latent ``z`` (L,) with ``mu = g_q(z)`` (the joint decoder), plus the
 proprioceptive higher orders ``mu'``, ``mu''`` (7,) each (the paper: "we track both the
 multimodal shared latent space z and the higher orders of the proprioceptive state").
 One free energy (:mod:`maic_jax.free_energy`), readings x = {q, dq, image}::
 
     F = 1/2 P_q |q - g_q(z)|^2 + 1/2 P_dq |dq - mu'|^2                       joints
-      + 1/2 sum_p Pi_p (x_v - g_v(z))_p^2                                    image (eq:g_i_vae)
+      + 1/2 sum_p Pi_p (x_v - g_v(z))_p^2                                    image
       + 1/2 P_mu |mu' + g_q(z) - q_d|^2 + 1/2 P_mu' |mu'' + mu'|^2          goal prior, f = q_d - mu
       + 1/2 sum_p Pi_d,p (x_vd - g_v(z))_p^2                                 goal image
     Pi = (1 + mask) / var_v,  Pi_d = (1 + mask) / var_vd,  mask = the MVAE's precision mask
 
 Belief flow = ``free_energy.belief_flow`` (autodiff through both decoders), rates per term
-(k_q joints, k_v image and goal image, k_mu goal prior and dq), which is eq:up_z_vae for
-z and eq:mu'_GP, eq:mu''_GP for the higher orders::
+(k_q joints, k_v image and goal image, k_mu goal prior and dq), which is the paper's
+MAIC-VAE latent update for z and MAIC-GP's mu', mu'' laws for the higher orders::
 
     z'   = - gamma [k_q J_q^T P_q (g_q - q) + k_v J_v^T Pi (g_v - x_v) + k_mu J_q^T P_mu eps_mu
                     + k_v J_v^T Pi_d (g_v - x_vd)]
@@ -24,11 +24,11 @@ z and eq:mu'_GP, eq:mu''_GP for the higher orders::
 ``gamma`` (``latent_gain``): the latent's units are whatever training made them, so the
 paper's rates (tuned for its network) have no meaning in z. We express the z flow in joint
 units: gamma = 7 / trace(J_q J_q^T), averaged over latents of the paper's goals, so that a
-rate k moves mu = g_q(z) about as fast as in MAIC-GP's eq:up_me_gp. There is no D z term:
+rate k moves mu = g_q(z) about as fast as in MAIC-GP's belief law. There is no D z term:
 the paper has no z', z'' ("we do not have access to the high-order generalized coordinates
 of the latent space").
 
-Action, eq:fin_action_MVAE (joints errors only, dx/da = I as the paper)::
+Action, the paper's MAIC-VAE action law (joints errors only, dx/da = I as the paper)::
 
     tau <- tau - dt k_a (P_q (q - g_q(z)) + P_dq (dq - mu'))     (free_energy.action_flow)
 
@@ -48,6 +48,9 @@ No ``free_energy_model``: the belief is a latent plus joint-space higher orders,
 
 Bad readings: a tick whose reading or update is not finite holds the last good belief and
 torque and counts it in ``State.n_bad``; the torque is always finite and within TAU_MAX.
+
+One module for one controller: its latent belief, the image and joint terms built on the
+trained MVAE, the camera-rate update and the presets all read the same :class:`Params`.
 """
 
 from __future__ import annotations
@@ -141,7 +144,15 @@ def _jacobian_traces(model: mvae.Model, qs: Array) -> tuple[Array, Array]:
 
 def goal_traces(model: mvae.Model, qs: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     """(tr(J_v^T W J_v), tr(J_q^T J_q)) per configuration of ``qs`` (default: the paper's
-    goals), float64: what :func:`latent_gain` and :func:`image_variance` average."""
+    goals), float64: what :func:`latent_gain` and :func:`image_variance` average.
+
+    Args:
+        model: the trained MVAE.
+        qs: (n, 7) joint configurations, rad (default: the paper's four goals).
+
+    Returns:
+        ``(tr_v, tr_q)``, each (n,) float64.
+    """
     qs = panda.GOALS if qs is None else np.asarray(qs)
     tv, tq = _jacobian_traces(model, jnp.asarray(qs, jnp.float32))
     return np.asarray(tv, np.float64), np.asarray(tq, np.float64)
@@ -151,7 +162,16 @@ def latent_gain(
     model: mvae.Model, qs: np.ndarray | None = None, traces: tuple | None = None
 ) -> float:
     """gamma = 7 / mean trace(J_q J_q^T) over latents encoded from joint configurations
-    (default: the paper's goals). ``traces``: :func:`goal_traces` of them, if at hand."""
+    (default: the paper's goals). ``traces``: :func:`goal_traces` of them, if at hand.
+
+    Args:
+        model: the trained MVAE.
+        qs: (n, 7) joint configurations, rad (default: the paper's goals).
+        traces: :func:`goal_traces` of ``qs``, to skip recomputing them.
+
+    Returns:
+        gamma, a float (joint units per latent unit squared).
+    """
     traces = goal_traces(model, qs) if traces is None else traces
     return float(panda.N_JOINTS / np.mean(traces[1]))
 
@@ -172,6 +192,17 @@ def image_variance(
     the training dataset"; per pixel that is the mask W (up to scale), and this fixes the
     scale, which otherwise depends on the number of pixels and on the decoder. ``traces``:
     :func:`goal_traces` of the goals, if at hand.
+
+    Args:
+        model: the trained MVAE.
+        ratio: the image term's curvature over the joints term's.
+        var_q: the joint-sense variance the ratio is taken at (rad^2).
+        k_q: the joints term's rate (1/s).
+        k_v: the image term's rate (1/s).
+        traces: :func:`goal_traces` of the goals, to skip recomputing them.
+
+    Returns:
+        var_v, a float (the per-pixel variance scale).
     """
     tv, tq = goal_traces(model) if traces is None else traces
     return float(k_v * np.mean(tv) * var_q / (ratio * k_q * np.mean(tq)))
@@ -185,6 +216,16 @@ def make_params(model: mvae.Model, **overrides) -> Params:
     overridden: an override of k_v then scales the image term, as a user asking for it
     expects, instead of being cancelled by a re-calibrated var_v. To keep the curvature
     ratio at other values, pass ``var_v=image_variance(model, var_q=..., k_q=..., k_v=...)``.
+
+    Args:
+        model: the trained MVAE.
+        **overrides: Params fields replacing the computed values.
+
+    Returns:
+        The validated Params.
+
+    Raises:
+        ValueError: a value :func:`validate_params` rejects.
     """
     traces = goal_traces(model)  # one decoder-Jacobian pass for var_v and gamma
     var_v = image_variance(model, traces=traces)
@@ -215,6 +256,11 @@ _NUMERIC = tuple(f for f in Params._fields if f != "model")
 
 
 def checkpoint_path() -> Path:
+    """Where the trained MVAE is read from: ``$MAIC_JAX_MVAE``, else :data:`DEFAULT_CHECKPOINT`.
+
+    Returns:
+        The checkpoint directory (it may not exist).
+    """
     return Path(os.environ.get("MAIC_JAX_MVAE", DEFAULT_CHECKPOINT))
 
 
@@ -237,18 +283,37 @@ def preset_params(
 
 
 def default_params() -> Params:
-    """MAIC-VAE with the trained MVAE at :func:`checkpoint_path`."""
+    """MAIC-VAE with the trained MVAE at :func:`checkpoint_path`.
+
+    Returns:
+        The ``"paper"`` Params of the trained MVAE.
+    """
     return preset_params(DEFAULT_PRESET)
 
 
 def ablated_params() -> Params:
-    """MAIC-VAE without the image sense (the paper's ablation)."""
+    """MAIC-VAE without the image sense (the paper's ablation).
+
+    Returns:
+        The ``"ablated"`` Params (``use_image = 0``) of the trained MVAE.
+    """
     return preset_params("ablated")
 
 
 def validate_params(p: Params) -> Params:
     """Reject a non-MVAE model, non-finite values, variances/rates/step/gain <= 0 and a
-    use_image other than 0 or 1."""
+    use_image other than 0 or 1.
+
+    Args:
+        p: the MAIC-VAE params.
+
+    Returns:
+        ``p`` unchanged.
+
+    Raises:
+        ValueError: a parameter is out of range or of the wrong shape; the message names the
+            controller and the parameter.
+    """
     if not isinstance(p.model, mvae.Model):
         raise ValueError("maic-vae: params.model must be a maic_jax.senses.mvae.Model")
     check_fields(
@@ -273,7 +338,15 @@ def _g_v(p: Params, z):
 
 
 def predicted_image(params: Params, z: Array) -> Array:
-    """g_v(z): the image the belief predicts, (latent,) -> (S, S) in [0, 1]."""
+    """g_v(z): the image the belief predicts, (latent,) -> (S, S) in [0, 1].
+
+    Args:
+        params: the params (``params.model``).
+        z: (latent,) the belief's latent.
+
+    Returns:
+        (S, S) the predicted grey image in [0, 1].
+    """
     return _g_v(params, z)
 
 
@@ -283,6 +356,15 @@ def _coords(p: Params, belief):
 
 
 def joint_modalities(p: Params) -> tuple[fe.Modality, ...]:
+    """The joint modalities: q predicted by g_q(z), dq by mu', both with dx/da = I.
+
+    Args:
+        p: the params.
+
+    Returns:
+        The q and dq :class:`~maic_jax.free_energy.Modality` terms (rates ``k_q`` and ``k_mu``,
+        action gain ``k_a``).
+    """
     return (
         fe.Modality("q", lambda b: _g_q(p, b["z"]), p.var_q, p.k_q, p.k_a, fe.IDENTITY),
         fe.Modality("dq", lambda b: b["mu_hi"][0], p.var_dq, p.k_mu, p.k_a, fe.IDENTITY),
@@ -290,6 +372,14 @@ def joint_modalities(p: Params) -> tuple[fe.Modality, ...]:
 
 
 def joint_priors(p: Params) -> tuple[fe.Prior, ...]:
+    """The goal prior: the AIC's prior dynamics f = goal.q - mu on [g_q(z), mu', mu''].
+
+    Args:
+        p: the params.
+
+    Returns:
+        The two prior-dynamics terms (variances ``var_mu``, ``var_dmu``, rate ``k_mu``).
+    """
     return fe.generalised_priors(
         lambda mu, goal: goal.q - mu,
         (p.var_mu, p.var_dmu),
@@ -299,11 +389,20 @@ def joint_priors(p: Params) -> tuple[fe.Prior, ...]:
 
 
 def image_terms(p: Params, predict: Callable[[dict], Array] | None = None):
-    """The image modality (eq:g_i_vae, no action: dx/da unknown) and the goal-image prior.
+    """The image modality (g_v(z); no action: dx/da unknown) and the goal-image prior.
 
     ``predict(belief)`` is the predicted image, g_v(z) by default; :func:`visual_drive`
     passes a belief that carries the decoded image instead, so that both terms share one
-    decoder pass."""
+    decoder pass.
+
+    Args:
+        p: the params.
+        predict: ``predict(belief) -> (S, S)``, the predicted image (default g_v(belief["z"])).
+
+    Returns:
+        ``(image modality, goal-image prior)``: per-pixel variances ``var_v / (1 + mask)`` and
+        ``var_vd / (1 + mask)``, rate ``k_v``.
+    """
     predict = predict or (lambda b: _g_v(p, b["z"]))
     mask = p.model.stats.mask
     w = 1.0 + mask.astype(jnp.promote_types(mask.dtype, jnp.asarray(p.var_v).dtype))
@@ -324,7 +423,18 @@ def _belief(state: State) -> dict:
 # ----------------------------------------------------------------------------- controller
 def init(params: Params, obs: Obs) -> State:
     """z from the encoder (image and joints, or joints only when ablated or no image), then
-    ``INIT_ITERS`` Gauss-Newton steps on |g_q(z) - q|^2; mu' = dq, mu'' = 0, tau = 0."""
+    ``INIT_ITERS`` Gauss-Newton steps on |g_q(z) - q|^2; mu' = dq, mu'' = 0, tau = 0.
+
+    Args:
+        params: the params.
+        obs: the first readings of one arm: q, dq (7,) and, with the camera, the image (S, S).
+
+    Returns:
+        The State at the first readings.
+
+    Raises:
+        ValueError: the image is not the MVAE's size.
+    """
     dtype = obs.q.dtype
     z_j = mvae.encode(params.model, None, obs.q, dtype)
     _check_image(params, obs.image)
@@ -375,6 +485,15 @@ def visual_drive(params: Params, state: State, obs: Obs, goal: Goal) -> Array:
     F's gradient with respect to the predicted image (both image terms, autodiff), pulled
     back through one VJP of the decoder. Differentiating F(z) in one go would decode twice
     (once per term) and run two decoder VJPs: twice the camera-rate cost.
+
+    Args:
+        params: the params.
+        state: the State (its latent z).
+        obs: the readings with the camera frame ``obs.image`` (S, S).
+        goal: the goal (``goal.image`` enters when not None).
+
+    Returns:
+        (latent,) the visual z flow, held by the slow step until the next frame.
     """
     return _visual_update(params, state, obs, goal)[0]
 
@@ -394,7 +513,20 @@ def _check_image(params: Params, image) -> None:
 
 
 def slow_step(params: Params, state: State, obs: Obs, goal: Goal) -> State:
-    """Camera-rate update: recompute the held visual drive from the new frame."""
+    """Camera-rate update: recompute the held visual drive from the new frame.
+
+    Args:
+        params: the params.
+        state: the State.
+        obs: the readings with the new camera frame (None: no update).
+        goal: the goal.
+
+    Returns:
+        The State with the new visual drive and image error.
+
+    Raises:
+        ValueError: the image is not the MVAE's size.
+    """
     if obs.image is None:
         return state
     _check_image(params, obs.image)
@@ -411,7 +543,18 @@ def slow_step(params: Params, state: State, obs: Obs, goal: Goal) -> State:
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
-    """One 1 kHz tick: joint-space belief flow + held visual drive, then the action."""
+    """One 1 kHz tick: joint-space belief flow + held visual drive, then the action.
+
+    Args:
+        params: the params.
+        state: the State of the previous tick.
+        obs: this tick's readings of one arm.
+        goal: this tick's goal (``goal.q`` (7,) rad).
+
+    Returns:
+        ``(state, tau)``: the new State and the commanded torque tau (7,) Nm, before the FCI
+        (finite, within ``panda.TAU_MAX``).
+    """
     x = {"q": obs.q, "dq": obs.dq}
     mods = joint_modalities(params)
     belief = _belief(state)
@@ -446,7 +589,16 @@ def readout(params: Params, state: State, obs: Obs) -> dict:
     of the last camera frame against the prediction the belief had when it arrived (held by
     the slow step: the log ticks fall between frames, and decoding again there cost as much
     as the visual update itself); z, the latent (logged, so predicted images can be decoded
-    afterwards)."""
+    afterwards).
+
+    Args:
+        params: the params.
+        state: the State.
+        obs: the readings (``image_err`` only when it has an image).
+
+    Returns:
+        ``{"mu_q": (7,) rad, "z": (latent,)[, "image_err": ()]}``.
+    """
     out = {"mu_q": _g_q(params, state.z), "z": state.z}
     if obs.image is not None:
         out["image_err"] = state.image_err
@@ -464,5 +616,14 @@ def controller(preset: str = DEFAULT_PRESET, **overrides: Any) -> Controller:
     """MAIC-VAE (``maic-vae``; ``maic-vae-ablated``, with no camera sense, for the preset
     ``"ablated"``), fields overridden; ``model`` replaces the trained MVAE (loaded from
     :func:`checkpoint_path` when params are made). See
-    :class:`~maic_jax.controllers.validation.PresetFactory`."""
+    :class:`~maic_jax.controllers.validation.PresetFactory`.
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: Params fields replaced after the preset (``model``: another MVAE).
+
+    Returns:
+        The Controller; equal requests return the same object, so compiled runners cached on it are
+        reused.
+    """
     return _FACTORY(preset, **overrides)

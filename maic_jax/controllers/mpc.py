@@ -145,7 +145,19 @@ _STATIC = ("horizon", "n_iter", "n_qp", "alphas")
 
 def make_params(preset: str = DEFAULT_PRESET, **overrides: Any) -> Params:
     """Params of a named preset (see :data:`PRESETS`) with fields overridden (arrays or the
-    static solver settings); validated."""
+    static solver settings); validated.
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: fields replaced after the preset: arrays, or the static solver settings
+            (``horizon``, ``n_iter``, ``n_qp``, ``alphas``).
+
+    Returns:
+        The validated Params.
+
+    Raises:
+        ValueError: an unknown preset or field, or a value :func:`validate_params` rejects.
+    """
     check_preset("mpc", preset, PRESETS, overrides, FIELDS)
     values = {**PRESETS[preset], **overrides}
     return validate_params(
@@ -154,12 +166,27 @@ def make_params(preset: str = DEFAULT_PRESET, **overrides: Any) -> Params:
 
 
 def default_params() -> Params:
-    """The paper's MPC (appendix table): N = 20, 0.1 s, W_goal = 400 I, W_a as published."""
+    """The paper's MPC (appendix table): N = 20, 0.1 s, W_goal = 400 I, W_a as published.
+
+    Returns:
+        The ``"paper"`` Params.
+    """
     return make_params(DEFAULT_PRESET)
 
 
 def validate_params(p: Params) -> Params:
-    """Raise ValueError on nonsense weights, bounds or solver settings; return p."""
+    """Raise ValueError on nonsense weights, bounds or solver settings; return p.
+
+    Args:
+        p: the MPC params.
+
+    Returns:
+        ``p`` unchanged.
+
+    Raises:
+        ValueError: a parameter is out of range or of the wrong shape; the message names the
+            controller and the parameter.
+    """
     per_joint = ("w_goal", "w_a", "q_min", "q_max", "dq_max", "tau_max")
     check_fields(
         "mpc",
@@ -181,7 +208,17 @@ def validate_params(p: Params) -> Params:
 def rk2(
     x: Float[Array, "14"], tau: Float[Array, "7"], h: Array, chain: dynamics.Chain | None = None
 ) -> Float[Array, "14"]:
-    """One explicit midpoint (RK2) step of the nominal arm, gravity off (see module doc)."""
+    """One explicit midpoint (RK2) step of the nominal arm, gravity off (see module doc).
+
+    Args:
+        x: (14,) state [q, dq], rad and rad/s.
+        tau: (7,) torque held over the step, Nm.
+        h: () step, s.
+        chain: the arm's kinematic chain (default: the bundled Panda's).
+
+    Returns:
+        (14,) the state after ``h``.
+    """
     n = panda.N_JOINTS
     q, dq = x[:n], x[n:]
     a1 = dynamics.chain_forward_dynamics(q, dq, tau, chain)
@@ -199,6 +236,15 @@ def rk2_jacobians(
         d q_m = [I, h/2 I, 0]                 d dq_m = [h/2 J1q, I + h/2 J1dq, h/2 J1u]
         d a_2 = J2q d q_m + J2dq d dq_m + [0, 0, J2u]
         d q+ = [I, 0, 0] + h d dq_m           d dq+ = [0, I, 0] + h d a_2
+
+    Args:
+        x: (14,) state [q, dq], rad and rad/s.
+        tau: (7,) torque held over the step, Nm.
+        h: () step, s.
+        chain: the arm's kinematic chain (default: the bundled Panda's).
+
+    Returns:
+        ``(A, B)``: (14, 14) d x+/d x and (14, 7) d x+/d tau.
     """
     n = panda.N_JOINTS
     dt = x.dtype
@@ -230,14 +276,32 @@ def _state_cost(p: Params, x: Array, q_goal: Array) -> Array:
 
 
 def bounds_ok(p: Params) -> Array:
-    """() bool: the bound set is feasible (traced check, for swept parameters)."""
+    """() bool: the bound set is feasible (traced check, for swept parameters).
+
+    Args:
+        p: the params (possibly batched).
+
+    Returns:
+        A () bool array.
+    """
     return jnp.all(p.q_min <= p.q_max) & jnp.all(p.dq_max > 0) & jnp.all(p.tau_max >= 0)
 
 
 def plan(
     p: Params, x0: Float[Array, "14"], q_goal: Float[Array, "7"], u_init: Float[Array, "N 7"]
 ) -> mpc_solver.Solution:
-    """Solve the MPC problem from x0 toward q_goal, warm started at u_init (N, 7)."""
+    """Solve the MPC problem from x0 toward q_goal, warm started at u_init (N, 7).
+
+    Args:
+        p: the params.
+        x0: (14,) measured state [q, dq].
+        q_goal: (7,) joint goal, rad.
+        u_init: (N, 7) warm start, Nm.
+
+    Returns:
+        The solver's :class:`~maic_jax.mpc_solver.Solution` (plan ``u`` (N, 7), its cost, and the
+        iteration's diagnostics).
+    """
     f = lambda x, u: rk2(x, u, p.h)
     stage = lambda x, u: _state_cost(p, x, q_goal) + jnp.sum(p.w_a * u**2)
     final = lambda x: _state_cost(p, x, q_goal)
@@ -257,6 +321,15 @@ def plan(
 
 
 def init(params: Params, obs: Obs) -> State:
+    """An empty plan (zeros), zero torque, no failures: the first slow step plans.
+
+    Args:
+        params: the params (``horizon``).
+        obs: the first readings (their dtype).
+
+    Returns:
+        The State.
+    """
     dt = obs.q.dtype
     return State(
         u_plan=jnp.zeros((params.horizon, panda.N_JOINTS), dt),
@@ -269,7 +342,17 @@ def init(params: Params, obs: Obs) -> State:
 
 
 def slow_step(params: Params, state: State, obs: Obs, goal: Goal) -> State:
-    """Replan (10 Hz): shifted warm start, solve, hold the first torque or zero on failure."""
+    """Replan (10 Hz): shifted warm start, solve, hold the first torque or zero on failure.
+
+    Args:
+        params: the params.
+        state: the State (the plan in force).
+        obs: the readings q, dq of this tick.
+        goal: the goal (``goal.q``).
+
+    Returns:
+        The State with the new plan, its first torque held, or zeros and a failure counted.
+    """
     x0 = jnp.concatenate([obs.q, obs.dq])
     valid = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(goal.q)) & bounds_ok(params)
     # the solver runs on finite stand-ins either way (no branch under vmap); discarded if invalid
@@ -292,12 +375,33 @@ def slow_step(params: Params, state: State, obs: Obs, goal: Goal) -> State:
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
-    """1 kHz tick: the zero-order-held torque of the plan in force."""
+    """1 kHz tick: the zero-order-held torque of the plan in force.
+
+    Args:
+        params: the params (unused).
+        state: the State.
+        obs: the readings (unused).
+        goal: the goal (unused).
+
+    Returns:
+        ``(state, tau)``: the State unchanged and the held torque (7,) Nm (zero where it is not
+        finite).
+    """
     del params, obs, goal
     return state, jnp.where(jnp.isfinite(state.tau), state.tau, 0.0)
 
 
 def readout(params: Params, state: State, obs: Obs) -> dict:
+    """The solver's health: failed plans so far and the cost of the plan in force.
+
+    Args:
+        params: the params (unused).
+        state: the State.
+        obs: the readings (unused).
+
+    Returns:
+        ``{"solver_fail": () int, "plan_cost": ()}``.
+    """
     del params, obs
     return {"solver_fail": state.n_fail, "plan_cost": state.cost}
 
@@ -309,5 +413,14 @@ _FACTORY = PresetFactory(_TEMPLATE, PRESETS, FIELDS, make_params, DEFAULT_PRESET
 
 def controller(preset: str = DEFAULT_PRESET, **overrides: Any) -> Controller:
     """The MPC (``mpc``) at the preset ``"paper"``, fields (arrays or static solver
-    settings) overridden (:class:`~maic_jax.controllers.validation.PresetFactory`)."""
+    settings) overridden (:class:`~maic_jax.controllers.validation.PresetFactory`).
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: fields (arrays or static solver settings) replaced after the preset.
+
+    Returns:
+        The Controller; equal requests return the same object, so compiled runners cached on it are
+        reused.
+    """
     return _FACTORY(preset, **overrides)

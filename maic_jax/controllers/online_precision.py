@@ -46,7 +46,7 @@ def online_precisions(
 ) -> Controller:
     """A controller that learns its variances online by descending F in log-precisions.
 
-    With lambda_m = log Pi_m = -log Sigma_m per component, F (eq:flaplace, with its
+    With lambda_m = log Pi_m = -log Sigma_m per component, F (the Laplace free energy, with its
     1/2 log|Sigma_m| terms) gives per component::
 
         dF/dlambda_m = 1/2 (Pi_m eps_m^2 - 1),       lambda_m <- lambda_m - dt rate dF/dlambda_m

@@ -112,7 +112,18 @@ DEFAULT_PRESET = "baioumy"
 
 
 def validate_params(p: Params) -> Params:
-    """Reject non-finite values, variances/rates/step <= 0 and negative gains."""
+    """Reject non-finite values, variances/rates/step <= 0 and negative gains.
+
+    Args:
+        p: the uAIC params.
+
+    Returns:
+        ``p`` unchanged.
+
+    Raises:
+        ValueError: a parameter is out of range or of the wrong shape; the message names the
+            controller and the parameter.
+    """
     check_fields(
         "uaic",
         p,
@@ -124,18 +135,44 @@ def validate_params(p: Params) -> Params:
 
 
 def make_params(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Params:
-    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated."""
+    """Params of a named preset (see :data:`PRESETS`) with fields overridden; validated.
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: fields replaced after the preset (scalars or per-joint (7,) values).
+
+    Returns:
+        The validated Params.
+
+    Raises:
+        ValueError: an unknown preset or field, or a value :func:`validate_params` rejects.
+    """
     return validate_params(from_preset("uaic", Params, PRESETS, preset, overrides))
 
 
 def default_params() -> Params:
+    """Baioumy et al.'s published values (``"baioumy"``).
+
+    Returns:
+        The ``"baioumy"`` Params.
+    """
     return make_params(DEFAULT_PRESET)
 
 
 def model(
     params: Params, mu_prev: Float[Array, "2 7"]
 ) -> tuple[tuple[fe.Modality, ...], tuple[fe.Prior, ...]]:
-    """The uAIC's free-energy terms; the prior is the one-step prediction from ``mu_prev``."""
+    """The uAIC's free-energy terms; the prior is the one-step prediction from ``mu_prev``.
+
+    Args:
+        params: the uAIC params.
+        mu_prev: (2, 7) the belief [mu, mu'] before the last update.
+
+    Returns:
+        ``(modalities, priors)``: the q and dq modalities (g_q = mu, g_dq = mu', no action: the
+        uAIC's action is its PID) and the two priors mu - (mu_p + dt mu'_p) and mu' - mu'_p, every
+        rate ``k_mu``.
+    """
     k = params.k_mu
     modalities = (
         fe.Modality("q", lambda b: b[0], params.var_q, rate=k),
@@ -151,12 +188,28 @@ def model(
 
 def free_energy_model(params: Params, state: State) -> fe.Terms:
     """:func:`model` in the protocol of ``Controller.free_energy_model``: the prior
-    predicts from ``state.mu_prev``."""
+    predicts from ``state.mu_prev``.
+
+    Args:
+        params: the params.
+        state: the State (its ``mu_prev`` (2, 7)).
+
+    Returns:
+        ``(modalities, priors)``, the terms of :func:`model`.
+    """
     return model(params, state.mu_prev)
 
 
 def init(params: Params, obs: Obs) -> State:
-    """mu = mu_prev = [q, dq], I = 0, tau = 0."""
+    """mu = mu_prev = [q, dq], I = 0, tau = 0.
+
+    Args:
+        params: the params.
+        obs: the first readings of one arm: q, dq (7,) rad, rad/s.
+
+    Returns:
+        The controller's State at the first readings.
+    """
     del params
     mu = jnp.stack([obs.q, obs.dq])
     z = jnp.zeros_like(obs.q)
@@ -164,7 +217,18 @@ def init(params: Params, obs: Obs) -> State:
 
 
 def step(params: Params, state: State, obs: Obs, goal: Goal) -> tuple[State, Array]:
-    """One tick: unbiased beliefs (gradient of F), then the PID action on the beliefs."""
+    """One tick: unbiased beliefs (gradient of F), then the PID action on the beliefs.
+
+    Args:
+        params: the params.
+        state: the State of the previous tick.
+        obs: this tick's readings of one arm.
+        goal: this tick's goal (``goal.q`` (7,) rad).
+
+    Returns:
+        ``(state, tau)``: the new State and the PID torque tau (7,) Nm, clipped to
+        ``panda.TAU_MAX``.
+    """
     good = all_finite(obs.q, obs.dq)
     x = {"q": jnp.where(good, obs.q, state.mu[0]), "dq": jnp.where(good, obs.dq, state.mu[1])}
     modalities, priors = model(params, state.mu_prev)
@@ -199,5 +263,14 @@ _FACTORY = PresetFactory(
 
 def controller(preset: str = DEFAULT_PRESET, **overrides: ArrayLike) -> Controller:
     """The uAIC (``uaic``) at a preset of :data:`PRESETS`, fields overridden
-    (:class:`~maic_jax.controllers.validation.PresetFactory`)."""
+    (:class:`~maic_jax.controllers.validation.PresetFactory`).
+
+    Args:
+        preset: a name of :data:`PRESETS`.
+        **overrides: Params fields replaced after the preset.
+
+    Returns:
+        The Controller; equal requests return the same object, so compiled runners cached on it are
+        reused.
+    """
     return _FACTORY(preset, **overrides)

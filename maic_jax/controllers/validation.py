@@ -29,7 +29,14 @@ Shape = tuple[Any, ...]  # ints, optionally led by ``...`` (any leading dimensio
 
 def param_fields(params: Any) -> tuple[str, ...]:
     """Array field names of a Params NamedTuple or flax struct dataclass (static fields,
-    ``pytree_node=False``, left out; :func:`maic_jax.search_space.fields`)."""
+    ``pytree_node=False``, left out; :func:`maic_jax.search_space.fields`).
+
+    Args:
+        params: a Params NamedTuple or flax struct dataclass.
+
+    Returns:
+        The names of its array fields, in declaration order.
+    """
     return search_space.fields(params)
 
 
@@ -147,6 +154,16 @@ def from_preset(
     """``cls(**{**presets[preset], **overrides})`` with every value as a JAX array (not yet
     validated).
 
+    Args:
+        controller: the name the messages start with.
+        cls: the Params class (a NamedTuple).
+        presets: preset name -> field values.
+        preset: the requested preset.
+        overrides: field -> value replacing the preset's.
+
+    Returns:
+        ``cls`` instance with every field a JAX array.
+
     Raises:
         ValueError: an unknown preset or field (:func:`check_preset`).
     """
@@ -196,7 +213,16 @@ class PresetFactory:
 
     def add_variant(self, preset: str, params: Callable[[], Any], **fields: Any) -> None:
         """Make ``preset`` a variant: ``params`` without overrides, ``fields`` of the
-        Controller replaced (e.g. ``name="maic-gp-ablated"``)."""
+        Controller replaced (e.g. ``name="maic-gp-ablated"``).
+
+        Args:
+            preset: one of the factory's presets.
+            params: the zero-argument params function of that preset.
+            **fields: Controller fields to replace for it (``name``, ``senses``).
+
+        Raises:
+            ValueError: ``preset`` is not one of the factory's presets.
+        """
         if preset not in self.presets:
             raise ValueError(f"{self.template.name}: {preset!r} is not a preset")
         self.named_params[preset] = params

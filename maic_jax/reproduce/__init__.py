@@ -1,5 +1,12 @@
-"""The statistics behind a reproduction of the paper's tables, without rollouts.
+"""A reproduction of the paper's tables: cells of many arms, statistics, verdicts, report.
 
+- :mod:`~maic_jax.reproduce.run`: ``maic reproduce`` and :func:`reproduce`, the cells
+  (controller x experiment, N arms), resume by cell, the persistent compilation cache.
+- :mod:`~maic_jax.reproduce.draws`: each arm's disturbance (:class:`DrawRanges`,
+  :func:`draw_arms`): arm 0 nominal, arms 1..N-1 drawn around it.
+- :mod:`~maic_jax.reproduce.report`: statistics per cell, rankings against the paper's,
+  verdicts (:func:`analyse`) and the files (``reproduction.md``, ``.json``, ``arms.csv``,
+  figures).
 - :mod:`~maic_jax.reproduce.paper`: the paper's Table 1 and Table 2 as data
   (:func:`load_paper_tables`, :func:`table1`, :func:`table2`, :func:`paper_ranking`,
   :func:`paper_results`).
@@ -9,6 +16,7 @@
   (:func:`all_verdicts`, :class:`Verdict`, :func:`verdicts_markdown`).
 """
 
+from maic_jax.reproduce.draws import ArmDraws, DrawRanges, draw_arms
 from maic_jax.reproduce.paper import (
     ABLATIONS,
     CONTROLLERS,
@@ -21,6 +29,15 @@ from maic_jax.reproduce.paper import (
     paper_results,
     table1,
     table2,
+)
+from maic_jax.reproduce.report import Analysis, Ranking, analyse
+from maic_jax.reproduce.run import (
+    Cell,
+    ReproductionResult,
+    config_hash,
+    enable_compilation_cache,
+    reproduce,
+    run_config,
 )
 from maic_jax.reproduce.statistics import (
     METRIC_NAMES,
@@ -43,6 +60,18 @@ from maic_jax.reproduce.verdicts import (
 
 __all__ = [
     "ABLATIONS",
+    "Analysis",
+    "ArmDraws",
+    "Cell",
+    "DrawRanges",
+    "Ranking",
+    "ReproductionResult",
+    "analyse",
+    "config_hash",
+    "draw_arms",
+    "enable_compilation_cache",
+    "reproduce",
+    "run_config",
     "CONTROLLERS",
     "EXPERIMENTS",
     "METRIC_NAMES",

@@ -255,7 +255,16 @@ _LOWEST_RULE = (
 
 def claim_c1(results: Results, **_: Any) -> Verdict:
     """C1: in the vanilla experiment MAIC-GP has the lowest full-run error, MAIC-VAE the
-    second lowest (parts: maic-gp lowest of all; maic-vae lowest of all but maic-gp)."""
+    second lowest (parts: maic-gp lowest of all; maic-vae lowest of all but maic-gp).
+
+    Args:
+        results: controller -> experiment -> phase ->
+            :class:`~maic_jax.reproduce.statistics.CellStats` of the goal RMSE.
+        **_: other options of :func:`all_verdicts`, ignored.
+
+    Returns:
+        The claim's :class:`Verdict` (``not run`` when a needed cell is missing).
+    """
     return _lowest_parts(
         "C1",
         "Vanilla experiment, full run: MAIC-GP has the lowest goal error, MAIC-VAE the second.",
@@ -271,7 +280,17 @@ def claim_c1(results: Results, **_: Any) -> Verdict:
 
 def claim_c2(results: Results, *, rel_tol: float = REL_TOL, **_: Any) -> Verdict:
     """C2: the AIF controllers' error does not change with the inertial change, while IC's
-    and MPC's steady offsets grow."""
+    and MPC's steady offsets grow.
+
+    Args:
+        results: controller -> experiment -> phase ->
+            :class:`~maic_jax.reproduce.statistics.CellStats` of the goal RMSE.
+        rel_tol: the relative change within which two errors are similar.
+        **_: other options of :func:`all_verdicts`, ignored.
+
+    Returns:
+        The claim's :class:`Verdict` (``not run`` when a needed cell is missing).
+    """
     text = (
         "Inertial change: the active-inference controllers' (AIC, uAIC, MAIC-GP, MAIC-VAE) "
         "error does not change, while IC's and MPC's offsets grow."
@@ -309,7 +328,16 @@ def _paired(
 
 
 def claim_c3(results: Results, **_: Any) -> Verdict:
-    """C3: a MAIC (GP or VAE) is the most accurate under the elastic constraint."""
+    """C3: a MAIC (GP or VAE) is the most accurate under the elastic constraint.
+
+    Args:
+        results: controller -> experiment -> phase ->
+            :class:`~maic_jax.reproduce.statistics.CellStats` of the goal RMSE.
+        **_: other options of :func:`all_verdicts`, ignored.
+
+    Returns:
+        The claim's :class:`Verdict` (``not run`` when a needed cell is missing).
+    """
     return _lowest_parts(
         "C3",
         "Elastic constraint, full run: MAIC-GP or MAIC-VAE has the lowest goal error.",
@@ -349,7 +377,18 @@ def recovers(
 def claim_c4(
     results: Results, *, rel_tol: float = REL_TOL, bound: float = RECOVERY_BOUND, **_: Any
 ) -> Verdict:
-    """C4: every controller but MPC recovers from the pushes; MPC does not."""
+    """C4: every controller but MPC recovers from the pushes; MPC does not.
+
+    Args:
+        results: controller -> experiment -> phase ->
+            :class:`~maic_jax.reproduce.statistics.CellStats` of the goal RMSE.
+        rel_tol: the relative change within which two errors are similar.
+        bound: a steady error (rad) at or below which a controller counts as recovered.
+        **_: other options of :func:`all_verdicts`, ignored.
+
+    Returns:
+        The claim's :class:`Verdict` (``not run`` when a needed cell is missing).
+    """
     text = "Human disturbances: every controller but MPC fully recovers from the pushes."
     rule = (
         "Steady-phase goal RMSE. A controller recovers when no arm failed in the human "
@@ -373,7 +412,16 @@ def claim_c4(
 
 
 def claim_c5(results: Results, **_: Any) -> Verdict:
-    """C5: MAIC (MAIC-VAE per the paper) rejects sensor noise best."""
+    """C5: MAIC (MAIC-VAE per the paper) rejects sensor noise best.
+
+    Args:
+        results: controller -> experiment -> phase ->
+            :class:`~maic_jax.reproduce.statistics.CellStats` of the goal RMSE.
+        **_: other options of :func:`all_verdicts`, ignored.
+
+    Returns:
+        The claim's :class:`Verdict` (``not run`` when a needed cell is missing).
+    """
     return _lowest_parts(
         "C5",
         "Sensor noise, full run: MAIC rejects noise best, MAIC-VAE lowest.",
@@ -388,7 +436,17 @@ def claim_c5(results: Results, **_: Any) -> Verdict:
 
 
 def claim_c6(results: Results, *, rel_tol: float = REL_TOL, **_: Any) -> Verdict:
-    """C6: removing the extra sense leaves the accuracy almost unchanged."""
+    """C6: removing the extra sense leaves the accuracy almost unchanged.
+
+    Args:
+        results: controller -> experiment -> phase ->
+            :class:`~maic_jax.reproduce.statistics.CellStats` of the goal RMSE.
+        rel_tol: the relative change within which two errors are similar.
+        **_: other options of :func:`all_verdicts`, ignored.
+
+    Returns:
+        The claim's :class:`Verdict` (``not run`` when a needed cell is missing).
+    """
     text = "Ablation: removing the extra sense leaves the control accuracy almost unchanged."
     rule = (
         "Full-run goal RMSE. For each pair (maic-gp, maic-gp-ablated), (maic-vae, "
@@ -415,7 +473,16 @@ def claim_c6(results: Results, *, rel_tol: float = REL_TOL, **_: Any) -> Verdict
 
 
 def claim_c7(results: Results, **_: Any) -> Verdict:
-    """C7: at steady state AIC is lowest in vanilla and human, uAIC in inertial."""
+    """C7: at steady state AIC is lowest in vanilla and human, uAIC in inertial.
+
+    Args:
+        results: controller -> experiment -> phase ->
+            :class:`~maic_jax.reproduce.statistics.CellStats` of the goal RMSE.
+        **_: other options of :func:`all_verdicts`, ignored.
+
+    Returns:
+        The claim's :class:`Verdict` (``not run`` when a needed cell is missing).
+    """
     return _lowest_parts(
         "C7",
         "Steady state: AIC has the lowest error in the vanilla and human experiments, uAIC in "

@@ -98,7 +98,16 @@ class CameraGeometry(NamedTuple):
 def camera_geometry(
     mj_model: mujoco.MjModel, size: int = IMAGE_SIZE, camera: str = panda.CAMERA_NAME
 ) -> CameraGeometry:
-    """Pixel rays of a fixed camera of ``mj_model`` and the primitives it sees."""
+    """Pixel rays of a fixed camera of ``mj_model`` and the primitives it sees.
+
+    Args:
+        mj_model: the C model.
+        size: the image side, pixels.
+        camera: the camera's name in the model.
+
+    Returns:
+        The :class:`CameraGeometry`.
+    """
     if size < 8:
         raise ValueError(f"image size must be >= 8 pixels, got {size}")
     try:
@@ -272,6 +281,14 @@ def make_camera(
     to ``q`` (extra DOFs, e.g. a payload's, at their reference). Each pixel ray is
     intersected with every drawn primitive in closed form; the nearest hit gives depth
     and normal; shading as in the module docstring. Output dtype follows ``q``.
+
+    Args:
+        mj_model: the C model (default: the bundled Panda).
+        size: the image side, pixels.
+        camera: the camera's name in the model.
+
+    Returns:
+        The camera function (jit- and vmap-able).
     """
     mj_model = panda.mj_model() if mj_model is None else mj_model
     geo = camera_geometry(mj_model, size, camera)
@@ -317,7 +334,15 @@ def make_camera(
 
 
 def silhouette(image: np.ndarray | Array, threshold: float = SILHOUETTE_THRESHOLD):
-    """Boolean mask of robot pixels of a grey image in [0, 1] (or uint8 in [0, 255])."""
+    """Boolean mask of robot pixels of a grey image in [0, 1] (or uint8 in [0, 255]).
+
+    Args:
+        image: (H, W) grey image.
+        threshold: the grey level in [0, 1] above which a pixel is the robot.
+
+    Returns:
+        (H, W) bool mask.
+    """
     image = np.asarray(image)
     if image.dtype == np.uint8:
         image = image / 255.0
@@ -325,14 +350,29 @@ def silhouette(image: np.ndarray | Array, threshold: float = SILHOUETTE_THRESHOL
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two boolean masks (1 when both are empty)."""
+    """Intersection over union of two boolean masks (1 when both are empty).
+
+    Args:
+        a: a boolean mask.
+        b: a boolean mask of the same shape.
+
+    Returns:
+        The IoU in [0, 1].
+    """
     a, b = np.asarray(a, bool), np.asarray(b, bool)
     union = np.logical_or(a, b).sum()
     return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
 
 
 def to_uint8(image: np.ndarray | Array) -> np.ndarray:
-    """Grey [0, 1] -> uint8 [0, 255] (rounded)."""
+    """Grey [0, 1] -> uint8 [0, 255] (rounded).
+
+    Args:
+        image: grey image(s) in [0, 1].
+
+    Returns:
+        The uint8 image(s), clipped to [0, 255].
+    """
     return np.clip(np.rint(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
 
 
@@ -371,6 +411,7 @@ class Renderer:
         return (rgb @ LUMA) / 255.0
 
     def close(self) -> None:
+        """Release the MuJoCo renderer (its OpenGL context); calling it again does nothing."""
         r, self._r = getattr(self, "_r", None), None
         if r is not None:
             r.close()
@@ -385,7 +426,19 @@ class Renderer:
 def render(
     qs: np.ndarray, mj_model: mujoco.MjModel | None = None, size: int = IMAGE_SIZE
 ) -> np.ndarray:
-    """Render joint configurations ``qs`` (N, 7) with MuJoCo's renderer: (N, H, W) in [0, 1]."""
+    """Render joint configurations ``qs`` (N, 7) with MuJoCo's renderer: (N, H, W) in [0, 1].
+
+    Args:
+        qs: (N, 7) joint configurations, rad.
+        mj_model: the C model (default: the bundled Panda).
+        size: the image side, pixels.
+
+    Returns:
+        (N, size, size) grey images in [0, 1].
+
+    Raises:
+        GLBackendError: no usable OpenGL backend.
+    """
     qs = np.asarray(qs, dtype=float)
     if qs.ndim != 2 or qs.shape[1] != panda.N_JOINTS:
         raise ValueError(f"qs must have shape (N, 7), got {qs.shape}")
@@ -394,5 +447,12 @@ def render(
 
 
 def batch(camera: Callable) -> Callable:
-    """A jitted, vmapped camera: (N, 7) -> (N, H, W)."""
+    """A jitted, vmapped camera: (N, 7) -> (N, H, W).
+
+    Args:
+        camera: a camera ``q (7,) -> (H, W)`` (:func:`make_camera`).
+
+    Returns:
+        The batched camera.
+    """
     return jax.jit(jax.vmap(camera))

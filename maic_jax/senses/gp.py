@@ -1,4 +1,4 @@
-"""Gaussian-process end-effector sense g_ee(mu): joints -> flange position (paper eq:g_ee).
+"""Gaussian-process end-effector sense g_ee(mu): joints -> flange position.
 
 Model (paper section "MAIC-GP", "Learning"; appendix "GP training"). Squared-exponential
 kernel with one length scale per joint (Theta = diag(l)^-2) plus white noise::
@@ -6,7 +6,7 @@ kernel with one length scale per joint (Theta = diag(l)^-2) plus white noise::
     k(a, b) = sigma_f^2 exp(-1/2 (a - b)^T Theta (a - b)) + sigma_n^2 delta_ab
 
 Three outputs (x, y, z) share the kernel; each output is standardised (mean m_j, std s_j)
-before fitting, as sklearn's ``normalize_y`` does. The posterior mean is (eq:g_ee)::
+before fitting, as sklearn's ``normalize_y`` does. The posterior mean, the paper's g_ee, is::
 
     g_ee(mu) = m + k(mu, X) alpha,     alpha = K^-1 Y  (the std folded in: (M, 3))
 
@@ -114,32 +114,76 @@ NOISE_FLOOR = 1e-3
 
 
 def kernel(a: Float[Array, "n 7"], b: Float[Array, "m 7"], ls, sf2) -> Float[Array, "n m"]:
-    """SE-ARD kernel matrix sigma_f^2 exp(-1/2 |(a_i - b_j) / l|^2) (no noise term)."""
+    """SE-ARD kernel matrix sigma_f^2 exp(-1/2 |(a_i - b_j) / l|^2) (no noise term).
+
+    Args:
+        a: (n, 7) inputs, rad.
+        b: (m, 7) inputs, rad.
+        ls: (7,) length scales, rad.
+        sf2: () signal variance sigma_f^2.
+
+    Returns:
+        (n, m) the kernel matrix.
+    """
     a, b = a / ls, b / ls
     d2 = jnp.sum(a**2, 1)[:, None] + jnp.sum(b**2, 1)[None, :] - 2.0 * a @ b.T
     return sf2 * jnp.exp(-0.5 * jnp.maximum(d2, 0.0))
 
 
 def predict(gp: GP, mu: Float[Array, "7"]) -> Float[Array, "3"]:
-    """g_ee(mu) = m + k(mu, X) alpha (eq:g_ee), flange position in m."""
+    """g_ee(mu) = m + k(mu, X) alpha: the GP's posterior mean, the flange position in m.
+
+    Args:
+        gp: the GP.
+        mu: (7,) joint angles, rad.
+
+    Returns:
+        (3,) the predicted flange position, m.
+    """
     d = (mu[None, :] - gp.X) / gp.lengthscale  # (M, 7)
     k = gp.signal_var * jnp.exp(-0.5 * jnp.sum(d * d, axis=1))  # (M,)
     return gp.y_mean + k @ gp.alpha
 
 
 def jacobian(gp: GP, mu: Float[Array, "7"]) -> Float[Array, "3 7"]:
-    """d g_ee / d mu by autodiff (the paper's closed form is checked in the tests)."""
+    """d g_ee / d mu by autodiff (the paper's closed form is checked in the tests).
+
+    Args:
+        gp: the GP.
+        mu: (7,) joint angles, rad.
+
+    Returns:
+        (3, 7) d g_ee / d mu, m/rad.
+    """
     return jax.jacfwd(predict, argnums=1)(gp, mu)
 
 
 def predict_batch(gp: GP, q: Float[Array, "N 7"], chunk: int = 4096) -> np.ndarray:
-    """(N, 3) predictions (numpy), evaluated in chunks."""
+    """(N, 3) predictions (numpy), evaluated in chunks.
+
+    Args:
+        gp: the GP.
+        q: (N, 7) joint angles, rad.
+        chunk: configurations per jitted call.
+
+    Returns:
+        (N, 3) predicted flange positions, m.
+    """
     f = jax.jit(jax.vmap(predict, in_axes=(None, 0)))
     return np.concatenate([np.asarray(f(gp, q[i : i + chunk])) for i in range(0, len(q), chunk)])
 
 
 def errors(gp: GP, q: np.ndarray, ee: np.ndarray) -> dict:
-    """End-effector errors |g_ee(q) - ee| (m): mean, rms, p95, max and the per-point array."""
+    """End-effector errors |g_ee(q) - ee| (m): mean, rms, p95, max and the per-point array.
+
+    Args:
+        gp: the GP.
+        q: (N, 7) joint angles, rad.
+        ee: (N, 3) true flange positions, m.
+
+    Returns:
+        ``mean_m``, ``rms_m``, ``p95_m``, ``max_m`` (floats, m) and ``per_point`` (N,).
+    """
     e = np.linalg.norm(predict_batch(gp, jnp.asarray(q)) - ee, axis=1)
     return {
         "mean_m": float(e.mean()),
@@ -159,6 +203,15 @@ def neg_log_marginal_likelihood(
     """-log p(Y | X, h), summed over the (standardised) outputs sharing the kernel::
 
     1/2 tr(Y^T K^-1 Y) + n_out sum log diag L + n n_out / 2 log 2 pi,  K = L L^T
+
+    Args:
+        h: the hyperparameters.
+        X: (n, 7) inputs, rad.
+        Y: (n, 3) standardised outputs.
+        noise_floor: added to sigma_n^2 (standardised units).
+
+    Returns:
+        () the negative log marginal likelihood.
     """
     ls, sf2, sn2 = jnp.exp(h.log_ls), jnp.exp(h.log_sf2), jnp.exp(h.log_sn2) + noise_floor
     K = kernel(X, X, ls, sf2) + sn2 * jnp.eye(X.shape[0], dtype=X.dtype)
@@ -192,7 +245,17 @@ class FitConfig(NamedTuple):
 def fit_hyper(
     X: np.ndarray, Y: np.ndarray, cfg: FitConfig, progress: bool = False
 ) -> tuple[Hyper, list[float]]:
-    """Adam on the negative log marginal likelihood over a random subset (seeded)."""
+    """Adam on the negative log marginal likelihood over a random subset (seeded).
+
+    Args:
+        X: (N, 7) inputs, rad.
+        Y: (N, 3) standardised outputs.
+        cfg: the fit's settings (subset size, steps, learning rate, seed, initial values).
+        progress: show a tqdm bar.
+
+    Returns:
+        ``(hyper, losses)``: the fitted :class:`Hyper` and the loss of every step.
+    """
     rng = np.random.default_rng(cfg.seed)
     n = min(cfg.n_hyper, len(X))
     idx = rng.choice(len(X), size=n, replace=False)
@@ -232,7 +295,22 @@ def fit(
 ) -> tuple[GP, dict]:
     """Fit a GP to (q (N, 7), ee (N, 3)); returns the GP and a dict of fitting facts.
 
-    ``hyper``: use these hyperparameters instead of fitting them (e.g. to compare sizes)."""
+    ``hyper``: use these hyperparameters instead of fitting them (e.g. to compare sizes).
+
+    Args:
+        q: (N, 7) joint angles, rad.
+        ee: (N, 3) flange positions, m.
+        cfg: the fit's settings.
+        progress: show a tqdm bar for the hyperparameters.
+        hyper: hyperparameters to use instead of fitting them.
+
+    Returns:
+        ``(gp, info)``: the :class:`GP` and the fit's facts (method, sizes, likelihoods, times,
+        hyperparameters, seed).
+
+    Raises:
+        ValueError: data of the wrong shapes or not finite, or an unknown method.
+    """
     q, ee = np.asarray(q, float), np.asarray(ee, float)
     if q.ndim != 2 or q.shape[1] != panda.N_JOINTS or ee.shape != (len(q), 3):
         raise ValueError(f"GP fit needs q (N, 7) and ee (N, 3), got {q.shape}, {ee.shape}")
@@ -306,7 +384,16 @@ def _dtc_weights(Z, X, Y, ls, sf2, sn2):
 
 
 def save(gp: GP, path: str | Path, extra: dict | None = None) -> Path:
-    """Write ``gp`` to ``path`` (.npz, no pickles) with its JSON header."""
+    """Write ``gp`` to ``path`` (.npz, no pickles) with its JSON header.
+
+    Args:
+        gp: the GP.
+        path: the .npz file (parent folders are made; written atomically).
+        extra: more header entries.
+
+    Returns:
+        ``path``.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {
@@ -326,7 +413,14 @@ def save(gp: GP, path: str | Path, extra: dict | None = None) -> Path:
 
 
 def read_header(path: str | Path) -> dict:
-    """The JSON header of a GP file (raises :class:`GPFileError` like :func:`load`)."""
+    """The JSON header of a GP file (raises :class:`GPFileError` like :func:`load`).
+
+    Args:
+        path: the GP file.
+
+    Returns:
+        The header dict (format, version, model hash, joints, kernel, basis size, extras).
+    """
     return _read(Path(path))[1]
 
 
@@ -354,6 +448,18 @@ def load(path: str | Path, n_joints: int = panda.N_JOINTS, model_hash: str | Non
     """Read a GP file; refuse one of another format, model hash or joint count.
 
     ``model_hash``: the model it must have been trained for (default: the bundled Panda's).
+
+    Args:
+        path: the GP file.
+        n_joints: the joints it must map.
+        model_hash: the model it must have been trained for (default: the bundled Panda's).
+
+    Returns:
+        The :class:`GP`, its arrays in the default float dtype.
+
+    Raises:
+        GPFileError: a missing, unreadable or foreign file, another model or joint count, bad shapes
+            or values.
     """
     path = Path(path)
     arrays, header = _read(path)
@@ -402,12 +508,23 @@ DEFAULT_SPEC = DefaultSpec()
 
 
 def cache_dir() -> Path:
-    """``$MAIC_JAX_CACHE`` or ``~/.cache/maic_jax``."""
+    """``$MAIC_JAX_CACHE`` or ``~/.cache/maic_jax``.
+
+    Returns:
+        The cache directory (it may not exist).
+    """
     return Path(os.environ.get("MAIC_JAX_CACHE", "~/.cache/maic_jax")).expanduser()
 
 
 def default_cache_path(spec: DefaultSpec | None = None) -> Path:
-    """The cache file of the default GP for ``spec`` (default :data:`DEFAULT_SPEC`)."""
+    """The cache file of the default GP for ``spec`` (default :data:`DEFAULT_SPEC`).
+
+    Args:
+        spec: the default GP's settings.
+
+    Returns:
+        The path, keyed by the settings and the model hash.
+    """
     spec = DEFAULT_SPEC if spec is None else spec
     f = spec.fit
     key = f"n{spec.grid_n}_{f.method}{f.n_basis}_f{f.noise_floor:g}_s{f.seed}"
@@ -415,7 +532,15 @@ def default_cache_path(spec: DefaultSpec | None = None) -> Path:
 
 
 def train_default(spec: DefaultSpec | None = None, progress: bool = True) -> tuple[GP, dict]:
-    """Make the data set and fit the default GP (what ``train/*.py`` do with defaults)."""
+    """Make the data set and fit the default GP (what ``train/*.py`` do with defaults).
+
+    Args:
+        spec: the default GP's settings (default :data:`DEFAULT_SPEC`).
+        progress: show progress bars.
+
+    Returns:
+        ``(gp, info)``: the GP and :func:`fit`'s facts with the data set and test errors.
+    """
     from maic_jax import ik
 
     spec = DEFAULT_SPEC if spec is None else spec
@@ -439,6 +564,16 @@ def load_default(path: str | Path | None = None, progress: bool = True) -> GP:
     (:func:`default_cache_path`), trained here (about a minute on 2 CPU cores, with a
     progress bar) and cached when missing. An explicit path that is missing or bad raises
     :class:`GPFileError`; so does a bad file at the other places (no silent retraining).
+
+    Args:
+        path: a GP file to read (first in the order above).
+        progress: say so and show a progress bar when training.
+
+    Returns:
+        The :class:`GP`.
+
+    Raises:
+        GPFileError: a missing or bad file at an explicit path, or a bad file at the other places.
     """
     if path is None:
         path = os.environ.get("MAIC_JAX_GP") or None

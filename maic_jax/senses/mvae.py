@@ -4,10 +4,11 @@ Two encoders into one shared latent z (sum fusion, as the authors), two decoders
 
     h = m_v E_v(x_v) + m_q E_q(x_q)          (m_v, m_q in {0, 1}: a missing sense adds 0)
     [z_mean, z_logvar] = W h + b,   z = z_mean + exp(z_logvar / 2) eps,   eps ~ N(0, I)
-    g_v(z): Dense -> (s0, s0, C) -> transposed convs (stride 2) -> sigmoid  (eq:g_i_vae)
-    g_q(z): MLP -> 7 joint angles (rad), de-normalised by the data's mean and std (eq:g_q_vae)
+    g_v(z): Dense -> (s0, s0, C) -> transposed convs (stride 2) -> sigmoid
+    g_q(z): MLP -> 7 joint angles (rad), de-normalised by the data's mean and std
 
-Loss, eq:Loss plus a KL term (the authors' code had none; ``beta = 0`` is theirs)::
+Loss, the paper's MVAE loss plus a KL term (the authors' code had none; ``beta = 0`` is
+theirs)::
 
     L = mean_p (1 + Pi_p) (g_v(z) - x_v)_p^2  +  w_q mean_j (g_q(z) - x_q)_j^2
         + beta mean_l KL(N(z_mean, diag exp(z_logvar)) || N(0, I))_l
@@ -65,6 +66,14 @@ class Config(NamedTuple):
     hidden: int = 256
 
     def check(self) -> Config:
+        """Check that the decoder and encoder sizes fit ``image_size``.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: sizes that do not fit, or a latent or hidden size < 1.
+        """
         n_up = len(self.dec_channels)
         if self.dec_s0 * 2**n_up != self.image_size:
             raise ValueError(
@@ -78,6 +87,11 @@ class Config(NamedTuple):
         return self
 
     def to_json(self) -> dict:
+        """The config as a JSON-able dict (tuples as lists).
+
+        Returns:
+            The dict.
+        """
         d = self._asdict()
         d["enc_channels"] = list(self.enc_channels)
         d["dec_channels"] = list(self.dec_channels)
@@ -85,6 +99,17 @@ class Config(NamedTuple):
 
     @classmethod
     def from_json(cls, d: dict) -> Config:
+        """The config of a :meth:`to_json` dict, checked.
+
+        Args:
+            d: the dict.
+
+        Returns:
+            The Config.
+
+        Raises:
+            ValueError: see :meth:`check`.
+        """
         d = dict(d)
         d["enc_channels"] = tuple(d["enc_channels"])
         d["dec_channels"] = tuple(d["dec_channels"])
@@ -153,6 +178,18 @@ def upsample_conv(
     not (on the 2-core CPU the visual update takes 4.66 ms in this form against 5.16 ms
     dilated, ``bench/results/vae-cpu.json``). A single 3x3 convolution with 4 Co outputs
     (one op instead of four) is about 2x slower in the same update.
+
+    Args:
+        x: (B, n, n, Ci) input.
+        kernel: (4, 4, Ci, Co) the transposed conv's kernel.
+        bias: (Co,) bias.
+        method: one of :data:`UPCONV_METHODS`.
+
+    Returns:
+        (B, 2n, 2n, Co) the upsampled output.
+
+    Raises:
+        ValueError: an unknown method.
     """
     if method not in UPCONV_METHODS:
         raise ValueError(f"upsample_conv: method must be one of {UPCONV_METHODS}, got {method!r}")
@@ -228,10 +265,18 @@ class JointDecoder(nn.Module):
 
 
 class MVAE(nn.Module):
+    """The network: image and joint encoders into one latent (sum fusion), image and joint decoders.
+
+    Attributes:
+        cfg: the architecture.
+        upconv: how the image decoder's transposed convs run (:data:`UPCONV_METHODS`).
+    """
+
     cfg: Config
     upconv: str = "auto"  # how the image decoder's transposed convs run (UPCONV_METHODS)
 
     def setup(self):
+        """The two encoders, the latent head and the two decoders."""
         self.enc_v = ImageEncoder(self.cfg)
         self.enc_q = JointEncoder(self.cfg)
         self.head = nn.Dense(2 * self.cfg.latent)
@@ -239,15 +284,42 @@ class MVAE(nn.Module):
         self.dec_q = JointDecoder(self.cfg)
 
     def encode(self, x_v, x_q_norm, m_v, m_q):
-        """Sum fusion; m_v, m_q (B,) in {0, 1} say which senses are present."""
+        """Sum fusion; m_v, m_q (B,) in {0, 1} say which senses are present.
+
+        Args:
+            x_v: (B, H, W) images in [0, 1].
+            x_q_norm: (B, 7) normalised joint angles.
+            m_v: (B,) 1 where the image is present, else 0.
+            m_q: (B,) 1 where the joints are present, else 0.
+
+        Returns:
+            ``(z_mean, z_logvar)``, each (B, L).
+        """
         h = m_v[:, None] * self.enc_v(x_v) + m_q[:, None] * self.enc_q(x_q_norm)
         out = self.head(nn.relu(h))
         return out[:, : self.cfg.latent], out[:, self.cfg.latent :]
 
     def decode_image(self, z, offset):
+        """g_v(z) for a batch of latents.
+
+        Args:
+            z: (B, L) latents.
+            offset: (H, W) logit of the mean image, added before the sigmoid.
+
+        Returns:
+            (B, H, W) images in [0, 1].
+        """
         return self.dec_v(z, offset)
 
     def decode_joints(self, z):
+        """g_q(z) for a batch of latents, in normalised units.
+
+        Args:
+            z: (B, L) latents.
+
+        Returns:
+            (B, 7) normalised joint angles.
+        """
         return self.dec_q(z)
 
     def __call__(self, x_v, x_q_norm, m_v, m_q, eps, offset):
@@ -306,7 +378,16 @@ class Model:
 
 
 def init(cfg: Config, key: Array, stats: Stats) -> Model:
-    """Fresh parameters (float32) for ``cfg``."""
+    """Fresh parameters (float32) for ``cfg``.
+
+    Args:
+        cfg: the architecture (checked).
+        key: the PRNG key of the initialisation.
+        stats: the data statistics kept with the model.
+
+    Returns:
+        The :class:`Model`.
+    """
     cfg = cfg.check()
     s = cfg.image_size
     b = 1
@@ -331,7 +412,18 @@ def _cast(tree, dtype):
 
 def decode_image(model: Model, z: Float[Array, " latent"]) -> Float[Array, "H W"]:
     """g_v(z) for one latent: (H, W) grey in [0, 1], of ``z``'s dtype, computed in
-    ``model.image_dtype`` (see :class:`Model`)."""
+    ``model.image_dtype`` (see :class:`Model`).
+
+    Args:
+        model: the MVAE.
+        z: (L,) latent.
+
+    Returns:
+        (H, W) grey image in [0, 1].
+
+    Raises:
+        ValueError: an unknown ``model.image_dtype``.
+    """
     if model.image_dtype not in IMAGE_DTYPES:
         raise ValueError(
             f"mvae: image_dtype must be one of {IMAGE_DTYPES}, got {model.image_dtype!r}"
@@ -344,7 +436,15 @@ def decode_image(model: Model, z: Float[Array, " latent"]) -> Float[Array, "H W"
 
 
 def decode_joints(model: Model, z: Float[Array, " latent"]) -> Float[Array, "7"]:
-    """g_q(z) for one latent: (7,) joint angles in rad."""
+    """g_q(z) for one latent: (7,) joint angles in rad.
+
+    Args:
+        model: the MVAE.
+        z: (L,) latent.
+
+    Returns:
+        (7,) joint angles, rad.
+    """
     params = _cast(model.params, z.dtype)
     out = model.net.apply({"params": params}, z[None], method=MVAE.decode_joints)[0]
     return model.stats.q_mean.astype(z.dtype) + model.stats.q_std.astype(z.dtype) * out
@@ -356,7 +456,20 @@ def encode(
     q: Float[Array, "7"] | None,
     dtype=None,
 ) -> Float[Array, " latent"]:
-    """Mean latent of one sample from the senses that are present (None: missing)."""
+    """Mean latent of one sample from the senses that are present (None: missing).
+
+    Args:
+        model: the MVAE.
+        image: (H, W) grey image in [0, 1], or None.
+        q: (7,) joint angles in rad, or None.
+        dtype: the dtype to compute in (default: that of ``q``, else of ``image``).
+
+    Returns:
+        (L,) the mean latent.
+
+    Raises:
+        ValueError: neither sense given, or an image of the wrong size.
+    """
     if image is None and q is None:
         raise ValueError("encode needs an image or joint angles")
     ref = q if q is not None else image
@@ -392,7 +505,20 @@ def loss_fn(
     key: Array,
     weights: LossWeights,
 ):
-    """The training loss (module docstring) on a batch; returns (loss, metrics dict)."""
+    """The training loss (module docstring) on a batch; returns (loss, metrics dict).
+
+    Args:
+        params: the flax params.
+        cfg: the architecture.
+        stats: the data statistics (normalisation, mask, offset).
+        images: (B, H, W) images in [0, 1].
+        q: (B, 7) joint angles, rad.
+        key: the PRNG key of the batch (sampling, modality dropout).
+        weights: the loss weights and dropout.
+
+    Returns:
+        ``(loss, metrics)``: the () loss and ``loss``, ``image_mse``, ``joint_mse``, ``kl``.
+    """
     f32 = jnp.float32
     images, q = images.astype(f32), q.astype(f32)
     b = images.shape[0]
@@ -416,7 +542,18 @@ def loss_fn(
 
 
 def reconstruct(model: Model, images: Array, q: Array, use_image=True, use_joints=True):
-    """Decoded (images, joints) from the mean latent of a batch (float32)."""
+    """Decoded (images, joints) from the mean latent of a batch (float32).
+
+    Args:
+        model: the MVAE.
+        images: (B, H, W) images in [0, 1].
+        q: (B, 7) joint angles, rad.
+        use_image: encode from the images.
+        use_joints: encode from the joints.
+
+    Returns:
+        ``(images, joints)``: (B, H, W) decoded images and (B, 7) decoded joint angles (rad).
+    """
     f32 = jnp.float32
     images, q = jnp.asarray(images, f32), jnp.asarray(q, f32)
     b = images.shape[0]
@@ -434,11 +571,26 @@ _reconstruct_jit = jax.jit(reconstruct, static_argnums=(3, 4))
 
 
 def param_count(tree) -> int:
+    """The number of parameters in a pytree.
+
+    Args:
+        tree: a pytree of arrays.
+
+    Returns:
+        The total size of its leaves.
+    """
     return int(sum(np.size(a) for a in jax.tree.leaves(tree)))
 
 
 def params_hash(params: dict) -> str:
-    """SHA-256 of the serialised parameters (identifies a trained model)."""
+    """SHA-256 of the serialised parameters (identifies a trained model).
+
+    Args:
+        params: the flax params.
+
+    Returns:
+        The hex digest.
+    """
     return hashlib.sha256(serialization.to_bytes(params)).hexdigest()
 
 
@@ -468,7 +620,16 @@ def _stats_dict(stats: Stats) -> dict:
 
 
 def save_model(path: str | Path, model: Model, extra_meta: dict | None = None) -> dict:
-    """Write ``model.msgpack`` + ``meta.json`` into directory ``path`` (atomic per file)."""
+    """Write ``model.msgpack`` + ``meta.json`` into directory ``path`` (atomic per file).
+
+    Args:
+        path: the checkpoint directory (created).
+        model: the MVAE.
+        extra_meta: more entries of ``meta.json``.
+
+    Returns:
+        The metadata written.
+    """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     blob = serialization.msgpack_serialize(
@@ -493,6 +654,17 @@ def save_model(path: str | Path, model: Model, extra_meta: dict | None = None) -
 
 
 def read_meta(path: str | Path) -> dict:
+    """The ``meta.json`` of a checkpoint, checked for the format.
+
+    Args:
+        path: the checkpoint directory.
+
+    Returns:
+        The metadata.
+
+    Raises:
+        CheckpointError: no ``meta.json``, or another format.
+    """
     path = Path(path)
     f = path / META_FILE
     if not f.exists():
@@ -507,7 +679,20 @@ def read_meta(path: str | Path) -> dict:
 
 
 def load_model(path: str | Path, image_size: int | None = None, latent: int | None = None) -> Model:
-    """Read a checkpoint; refuse one made for another image size or latent size."""
+    """Read a checkpoint; refuse one made for another image size or latent size.
+
+    Args:
+        path: the checkpoint directory.
+        image_size: the image side the model must take (None: any).
+        latent: the latent size it must have (None: any).
+
+    Returns:
+        The :class:`Model`.
+
+    Raises:
+        CheckpointError: no checkpoint, another size, bad shapes, or parameters that do not match
+            the recorded hash.
+    """
     path = Path(path)
     meta = read_meta(path)
     if image_size is not None and meta["image_size"] != image_size:
@@ -550,12 +735,26 @@ class TrainConfig(NamedTuple):
     save_every: int = 200
 
     def to_json(self) -> dict:
+        """The settings as a JSON-able dict.
+
+        Returns:
+            The dict (the loss weights nested).
+        """
         d = self._asdict()
         d["weights"] = self.weights._asdict()
         return d
 
 
 def data_fingerprint(images: np.ndarray, q: np.ndarray) -> str:
+    """A short hash of a data set (images and joints), kept with a checkpoint.
+
+    Args:
+        images: (N, H, W) uint8 images.
+        q: (N, 7) joint angles.
+
+    Returns:
+        16 hex digits.
+    """
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(images).tobytes())
     h.update(np.ascontiguousarray(q, np.float32).tobytes())
@@ -563,7 +762,16 @@ def data_fingerprint(images: np.ndarray, q: np.ndarray) -> str:
 
 
 def split(n: int, eval_frac: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded (train, eval) index split."""
+    """Seeded (train, eval) index split.
+
+    Args:
+        n: the number of samples.
+        eval_frac: the evaluation fraction (at least one sample).
+        seed: the permutation's seed.
+
+    Returns:
+        ``(train, eval)`` sorted index arrays.
+    """
     perm = np.random.default_rng(seed).permutation(n)
     n_eval = max(1, int(round(eval_frac * n)))
     return np.sort(perm[n_eval:]), np.sort(perm[:n_eval])
@@ -575,6 +783,16 @@ def evaluate(model: Model, images_u8: np.ndarray, q: np.ndarray, batch: int = 25
     image_fro: Frobenius norm ||x_v - g_v(z)||_F per image (the paper's measure), mean and
     median; image_mse: mean squared pixel error; joint_rmse: RMS joint error (rad);
     joint_max: largest joint error (rad).
+
+    Args:
+        model: the MVAE.
+        images_u8: (N, H, W) uint8 images.
+        q: (N, 7) joint angles, rad.
+        batch: samples per call.
+
+    Returns:
+        Per tag (``both``, ``joints_only``, ``image_only``): ``image_fro_mean``,
+        ``image_fro_median``, ``image_mse``, ``joint_rmse``, ``joint_max``.
     """
     rec = _reconstruct_jit
     out = {}
@@ -649,6 +867,23 @@ def fit(
     saved, and the data order of an epoch is a pure function of (seed, epoch), so a resumed
     run repeats the uninterrupted run's steps exactly. ``stop_after``: stop after that many
     steps in all without a final save (as a kill would); for tests.
+
+    Args:
+        images_u8: (N, H, W) uint8 images.
+        q: (N, 7) joint angles, rad.
+        image_var: (H, W) per-pixel variance of the training images (the mask).
+        cfg: the architecture.
+        tc: the training settings.
+        ckpt_dir: the checkpoint directory (resumed from when it holds a matching run).
+        stop_after: stop after that many steps in all, without a final save.
+        progress: show a progress bar.
+        log: called with one line per epoch.
+
+    Returns:
+        ``(model, history)``: the trained :class:`Model` and one dict of metrics per epoch.
+
+    Raises:
+        ValueError: data of the wrong dtype or shape.
     """
     import optax
 

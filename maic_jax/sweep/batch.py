@@ -37,7 +37,17 @@ _RUNNERS: dict[tuple, Callable] = {}
 
 def runner_for(problem: Problem, params_axes: Any, model_batched: bool) -> Callable:
     """The compiled batched rollout of a problem (cached per structure). ``params_axes``:
-    ``params_in_axes`` of :func:`maic_jax.rollout.make_runner` (None, 0 or per field)."""
+    ``params_in_axes`` of :func:`maic_jax.rollout.make_runner` (None, 0 or per field).
+
+    Args:
+        problem: the problem.
+        params_axes: ``params_in_axes`` of :func:`maic_jax.rollout.make_runner` (None, 0 or a pytree
+            of 0 / None per field).
+        model_batched: the model carries the arm axis in the fields of :func:`mc_model_in_axes`.
+
+    Returns:
+        The jitted runner (logs off).
+    """
     axes_key = (
         params_axes
         if params_axes in (None, 0)
@@ -57,7 +67,15 @@ def runner_for(problem: Problem, params_axes: Any, model_batched: bool) -> Calla
 
 
 def params_axes(params: PyTree, batched_fields: Sequence[str]) -> PyTree:
-    """``in_axes`` of params whose ``batched_fields`` carry the arm axis (others shared)."""
+    """``in_axes`` of params whose ``batched_fields`` carry the arm axis (others shared).
+
+    Args:
+        params: the params.
+        batched_fields: the fields with the arm axis.
+
+    Returns:
+        A params-shaped pytree of 0 (batched) and None (shared).
+    """
     return ss.replace(
         params,
         **{
@@ -85,7 +103,21 @@ def evaluate(
     (default: a multiple of the device count). ``batched_fields``: only these params
     fields carry the arm axis (e.g. the searched ones, from
     ``search_space.to_params(..., broadcast=False)``); default all. Returns
-    :func:`arm_table`."""
+    :func:`arm_table`.
+
+    Args:
+        problem: the problem.
+        ids: (n,) trial indices (their keys: :func:`trial_keys`).
+        params: params with the arm axis n, or None for the base params.
+        dists: batched disturbances, or None to draw them.
+        model: a batched model (:func:`draw_scenarios`), or None for the plant's.
+        mesh: the device mesh (default: all devices).
+        batch_to: pad the batch to at least this many arms (one compiled shape for every chunk).
+        batched_fields: the params fields with the arm axis (default: all).
+
+    Returns:
+        The per-arm table (:func:`arm_table`): column -> (n,) array.
+    """
     ids = np.asarray(ids)
     n = ids.size
     mesh = device_mesh() if mesh is None else mesh
@@ -143,6 +175,19 @@ def evaluate_experiments(
     ``inertial``) and every param set run as one batch (one compilation per structure);
     arm ``a`` of a scenario sees the same seeded disturbance under every param set.
     Returns ``{label: {scenario: arm_table}}``.
+
+    Args:
+        controller: a Controller or a registered name.
+        params: label -> Params (unbatched).
+        scenarios: scenario names.
+        quick: hold each goal 5 s.
+        duration_s: the protocol's length, s (default: the scenario's).
+        n_arms: seeded arms per scenario and param set.
+        seed: the seed of the draws.
+
+    Returns:
+        ``{label: {scenario: table}}``, each table column -> (n_arms,) array (with
+        ``learned_<field>`` for an :func:`online_precisions` controller).
     """
     ctrl = get_controller(controller)
     scs = [scen.get(s) for s in scenarios]

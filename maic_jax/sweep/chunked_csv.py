@@ -34,12 +34,26 @@ def _fmt(v) -> str:
 
 
 def meta_digest(meta: Mapping) -> str:
-    """A short hash of a sweep's description (``<csv>.meta.json``)."""
+    """A short hash of a sweep's description (``<csv>.meta.json``).
+
+    Args:
+        meta: the sweep's description (JSON-able; other values by ``str``).
+
+    Returns:
+        16 hex digits of the SHA-256 of its sorted JSON.
+    """
     return hashlib.sha256(json.dumps(meta, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """A sweep CSV as columns (numbers parsed; a torn last line ignored)."""
+    """A sweep CSV as columns (numbers parsed; a torn last line ignored).
+
+    Args:
+        path: the CSV file.
+
+    Returns:
+        Column -> array (``trial`` int64, ``failed`` bool, others float); empty for an empty file.
+    """
     header, rows = _read_rows(Path(path))
     if header is None:
         return {}
@@ -91,6 +105,23 @@ def run_chunked(
     column set must not change between chunks). Resumes from the trials already in the
     file when its ``<path>.meta.json`` matches ``meta``; ``fresh=True`` starts over.
     ``on_chunk(k)`` is called after chunk k is on disk. Returns the whole CSV's columns.
+
+    Args:
+        path: the CSV file (parent folders are made).
+        n_trials: the number of trials N.
+        chunk: trials per chunk (>= 1).
+        eval_chunk: ``eval_chunk(ids) -> {column: (len(ids),) array}``.
+        meta: the sweep's description, kept in ``<path>.meta.json``.
+        fresh: delete the CSV and its meta file first.
+        progress: show a tqdm bar.
+        on_chunk: called with the chunk's index after each chunk is on disk.
+
+    Returns:
+        The whole CSV's columns (:func:`read_csv`) on process 0; an empty dict on the others.
+
+    Raises:
+        ValueError: ``chunk < 1``, a CSV of a different sweep, or columns that change between
+            chunks.
     """
     if chunk < 1:
         raise ValueError(f"chunk size must be >= 1, got {chunk}")

@@ -45,7 +45,14 @@ PyTree = Any
 
 
 def differentiable_model(model: Any) -> Any:
-    """The model with constraints disabled: no solver ``while_loop``."""
+    """The model with constraints disabled: no solver ``while_loop``.
+
+    Args:
+        model: an MJX model.
+
+    Returns:
+        The model with ``DisableBit.CONSTRAINT`` set.
+    """
     from mujoco import mjx
 
     flags = model.opt.disableflags | mjx.DisableBit.CONSTRAINT
@@ -69,6 +76,18 @@ def rollout_loss(
     ``slow_every`` ticks), written as windows of ``window`` ticks under ``jax.checkpoint``
     so reverse mode keeps one carry per window. ``truncate``: stop the gradient through the
     carried state at window boundaries (truncated backpropagation through time).
+
+    Args:
+        problem: the problem (controller, plant, timing, goals, start).
+        params: the controller's params.
+        dist: this arm's disturbance.
+        key: this arm's PRNG key.
+        model: the MJX model (:func:`differentiable_model` for reverse mode).
+        window: ticks per checkpointed window (rounded down to a multiple of the slow period).
+        truncate: stop the gradient through the state at window boundaries.
+
+    Returns:
+        ``(loss, failed)``: () rad^2 and () bool.
     """
     ctrl, tm = problem.controller, problem.timing
     senses = tuple(s for s in ctrl.senses if s != "image")
@@ -136,6 +155,20 @@ def make_coord_loss(
     ``theta`` (d,) are the search coordinates of :func:`maic_jax.search_space.to_coords`
     (log of log-scaled dimensions); ``mode`` ``"reverse"`` (grad) or ``"forward"`` (jacfwd),
     both on :func:`differentiable_model`.
+
+    Args:
+        problem: the problem (its base params are the point the searched fields replace).
+        space: the search space.
+        n_arms: seeded arms whose losses are averaged (their own disturbance draws).
+        window: ticks per checkpointed window.
+        truncate: truncated backpropagation at window boundaries.
+        mode: ``"reverse"`` or ``"forward"``.
+
+    Returns:
+        The jitted function; ``failed`` is True when any arm failed.
+
+    Raises:
+        ValueError: an unknown ``mode``.
     """
     if mode not in ("reverse", "forward"):
         raise ValueError(f"gradient mode must be 'reverse' or 'forward', got {mode!r}")
@@ -184,7 +217,15 @@ def make_coord_loss(
 
 
 class GradStep(NamedTuple):
-    """One iterate of :func:`grad_search`."""
+    """One iterate of :func:`grad_search`.
+
+    Attributes:
+        it: the iteration, 0 = the start.
+        values: (d,) the search values (not coordinates) at this iterate.
+        loss: the mean loss of the arms, rad^2.
+        grad_norm: the norm of the gradient in search coordinates.
+        failed: an arm failed at this point.
+    """
 
     it: int
     values: np.ndarray  # (d,) search values
@@ -210,7 +251,24 @@ def grad_search(
     """Adam on the search coordinates after global-norm clipping (optax), projected into
     the box. A step that lands on a failed arm (or a non-finite loss or gradient) goes back
     to the last good point and halves the step size from then on. Returns every iterate
-    (the last one has no update after it)."""
+    (the last one has no update after it).
+
+    Args:
+        problem: the problem.
+        space: the search space.
+        init_values: (d,) the start, in search values (clipped into the box).
+        steps: Adam steps.
+        lr: Adam's step size in search coordinates.
+        clip: the global-norm gradient clip.
+        n_arms: seeded arms averaged per step.
+        window: ticks per checkpointed window.
+        truncate: truncated backpropagation at window boundaries.
+        mode: ``"reverse"`` or ``"forward"``.
+        callback: called with each :class:`GradStep` as it is made.
+
+    Returns:
+        The ``steps + 1`` iterates, the start first.
+    """
     import optax
 
     f = make_coord_loss(problem, space, n_arms=n_arms, window=window, truncate=truncate, mode=mode)

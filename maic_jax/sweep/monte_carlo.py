@@ -52,7 +52,15 @@ MC_SCENARIO = scen.Scenario(
 
 
 def mc_model_in_axes(model: Any) -> Any:
-    """``in_axes`` of a model batched by :func:`draw_scenarios` (mass, armature, slosh)."""
+    """``in_axes`` of a model batched by :func:`draw_scenarios` (mass, armature, slosh).
+
+    Args:
+        model: the plant's MJX model (its structure).
+
+    Returns:
+        The model-shaped ``in_axes`` pytree: 0 on masses, inertias, ``gravcomp``, armature,
+        ``jnt_stiffness`` and ``dof_damping``, None elsewhere.
+    """
     axes = scen.model_in_axes(model)
     return axes.tree_replace({"jnt_stiffness": 0, "dof_damping": 0})
 
@@ -60,7 +68,20 @@ def mc_model_in_axes(model: Any) -> Any:
 def draw_scenarios(
     problem: Problem, ids: np.ndarray, ranges: MCRanges = MCRanges()
 ) -> tuple[plant_lib.Disturbance, Any, dict[str, np.ndarray]]:
-    """Per-trial (disturbance, model, drawn values) from the trials' keys (deterministic)."""
+    """Per-trial (disturbance, model, drawn values) from the trials' keys (deterministic).
+
+    Args:
+        problem: the problem (its scenario, plant and seed).
+        ids: (n,) trial indices.
+        ranges: the draws' ranges.
+
+    Returns:
+        ``(dist, model, drawn)``: the batched disturbance (arm axis n), the model batched in the
+        fields of :func:`mc_model_in_axes`, and the drawn values, name -> (n,) numpy array.
+
+    Raises:
+        ValueError: a range that is not 0 <= low <= high.
+    """
     for name, r in ranges._asdict().items():
         if isinstance(r, tuple) and not (np.all(np.isfinite(r)) and r[0] <= r[1] and r[0] >= 0):
             raise ValueError(f"Monte Carlo range {name} must be 0 <= low <= high, got {r}")

@@ -28,7 +28,14 @@ def _jsonable(x) -> Any:
 
 def save_params(path: str | Path, controller: str, params: PyTree, **info: Any) -> None:
     """Write ``{"controller": name, "params": {field: value}, ...info}`` as JSON (numeric
-    array fields only: a nested field such as a learned sense's model keeps its default)."""
+    array fields only: a nested field such as a learned sense's model keeps its default).
+
+    Args:
+        path: the JSON file (parent folders are made).
+        controller: the controller's registered name.
+        params: its params.
+        **info: more entries of the document (e.g. the loss of the trial).
+    """
     doc = {
         "controller": controller,
         "params": {f: _jsonable(v) for f, v in ss.array_fields(params).items()},
@@ -43,6 +50,17 @@ def load_params(path: str | Path, controller: str | Controller) -> PyTree:
 
     Fields missing from the file keep their defaults; a file for another controller or a
     field the controller does not have is a ValueError.
+
+    Args:
+        path: the JSON file.
+        controller: the controller, or its registered name.
+
+    Returns:
+        The controller's default params with the file's fields, validated.
+
+    Raises:
+        ValueError: an unreadable file, another controller's file, or a field the controller does
+            not have.
     """
     ctrl = get_controller(controller)
     try:

@@ -24,7 +24,19 @@ PyTree = Any
 
 
 class Problem(NamedTuple):
-    """What a batch of trials of one controller on one protocol needs (static + data)."""
+    """What a batch of trials of one controller on one protocol needs (static + data).
+
+    Attributes:
+        controller: the controller.
+        scenario: the scenario (quick or full protocol).
+        plant: its plant.
+        timing: the protocol's ticks.
+        goals: the goal sequence (:func:`maic_jax.rollout.make_goals`).
+        q0: (7,) start configuration, rad.
+        base_params: the params a trial starts from (its searched fields replaced).
+        seed: the seed of the trials' keys.
+        common_noise: every trial sees the same disturbance draw (common random numbers).
+    """
 
     controller: Controller
     scenario: scen.Scenario
@@ -41,7 +53,14 @@ _PLANTS: dict[Any, plant_lib.Plant] = {}
 
 
 def plant_for(sc: scen.Scenario) -> plant_lib.Plant:
-    """One plant per structure (the bottle or none), so compiled runners are reused."""
+    """One plant per structure (the bottle or none), so compiled runners are reused.
+
+    Args:
+        sc: the scenario.
+
+    Returns:
+        The cached plant for its structure and the current x64 setting.
+    """
     key = (sc.bottle, jax.config.jax_enable_x64)
     if key not in _PLANTS:
         _PLANTS[key] = scen.build_plant(sc)
@@ -49,7 +68,14 @@ def plant_for(sc: scen.Scenario) -> plant_lib.Plant:
 
 
 def get_controller(controller: str | Controller) -> Controller:
-    """The registered controller of that name, or the controller itself."""
+    """The registered controller of that name, or the controller itself.
+
+    Args:
+        controller: a Controller or a registered name.
+
+    Returns:
+        The Controller.
+    """
     return registry.get(controller) if isinstance(controller, str) else controller
 
 
@@ -64,7 +90,25 @@ def make_problem(
     base_params: PyTree | None = None,
     plant: plant_lib.Plant | None = None,
 ) -> Problem:
-    """A controller on a scenario's protocol (``quick``: 5 s per goal), seeded."""
+    """A controller on a scenario's protocol (``quick``: 5 s per goal), seeded.
+
+    Args:
+        controller: a Controller or a registered name.
+        scenario: a Scenario or a scenario name.
+        quick: hold each goal 5 s (:func:`maic_jax.scenarios.quick`).
+        duration_s: the protocol's length, s (default: the scenario's).
+        seed: the seed of the trials' keys.
+        common_noise: one disturbance draw for every trial (a gain search); False: each trial its
+            own (a Monte Carlo).
+        base_params: the params trials start from (default: the controller's defaults), validated.
+        plant: the plant (default: :func:`plant_for`).
+
+    Returns:
+        The :class:`Problem`.
+
+    Raises:
+        ValueError: an image controller (sweeps need no camera), or params the controller rejects.
+    """
     ctrl = get_controller(controller)
     if "image" in ctrl.senses:
         raise ValueError(f"{ctrl.name}: sweeps of image controllers are not supported here")
@@ -83,7 +127,15 @@ def make_problem(
 
 def trial_keys(problem: Problem, ids: np.ndarray) -> tuple[Array, Array]:
     """(disturbance keys, arm keys) per trial: from the trial index, or one pair for all
-    trials when ``common_noise``."""
+    trials when ``common_noise``.
+
+    Args:
+        problem: the problem (its seed and ``common_noise``).
+        ids: (n,) trial indices.
+
+    Returns:
+        ``(dist_keys, arm_keys)``, each (n, 2) PRNG keys.
+    """
     base = jax.random.PRNGKey(problem.seed)
     ids = np.asarray(ids)
     src = np.zeros_like(ids) if problem.common_noise else ids
@@ -92,7 +144,15 @@ def trial_keys(problem: Problem, ids: np.ndarray) -> tuple[Array, Array]:
 
 
 def sample_dists(problem: Problem, dist_keys: Array) -> plant_lib.Disturbance:
-    """The scenario's disturbances drawn from ``dist_keys`` (one per trial)."""
+    """The scenario's disturbances drawn from ``dist_keys`` (one per trial).
+
+    Args:
+        problem: the problem.
+        dist_keys: (n, 2) PRNG keys.
+
+    Returns:
+        The batched :class:`~maic_jax.plant.Disturbance` (arm axis n).
+    """
     dtype = problem.plant.model.opt.timestep.dtype
     return jax.vmap(lambda k: scen.sample_disturbance(problem.scenario, problem.plant, k, dtype))(
         dist_keys

@@ -31,6 +31,14 @@ def init_distributed(
     Arguments default to the environment: ``MAIC_COORDINATOR`` (host:port),
     ``MAIC_NUM_PROCESSES``, ``MAIC_PROCESS_ID``. With none set this is a no-op (one process).
     On CPU the cross-process collectives use gloo.
+
+    Args:
+        coordinator: ``host:port`` of process 0 (default ``$MAIC_COORDINATOR``).
+        num_processes: the number of processes (default ``$MAIC_NUM_PROCESSES``).
+        process_id: this process's index (default ``$MAIC_PROCESS_ID``).
+
+    Returns:
+        True when this process joined a multi-process run, False for a single process.
     """
     coordinator = coordinator or os.environ.get("MAIC_COORDINATOR")
     if not coordinator:
@@ -46,18 +54,37 @@ def init_distributed(
 
 
 def is_writer() -> bool:
-    """Only process 0 writes files."""
+    """Only process 0 writes files.
+
+    Returns:
+        True on process 0.
+    """
     return jax.process_index() == 0
 
 
 def device_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """A 1-D mesh ``("batch",)`` over the given (default: all visible) devices."""
+    """A 1-D mesh ``("batch",)`` over the given (default: all visible) devices.
+
+    Args:
+        devices: the devices (default: ``jax.devices()``).
+
+    Returns:
+        The Mesh.
+    """
     devices = jax.devices() if devices is None else list(devices)
     return Mesh(np.asarray(devices), (BATCH,))
 
 
 def padded(n: int, multiple: int) -> int:
-    """The smallest multiple of ``multiple`` that is >= n."""
+    """The smallest multiple of ``multiple`` that is >= n.
+
+    Args:
+        n: the batch size.
+        multiple: the device count.
+
+    Returns:
+        The padded size.
+    """
     return -(-n // multiple) * multiple
 
 
@@ -67,7 +94,16 @@ def _global(x: np.ndarray, sharding: NamedSharding) -> jax.Array:
 
 
 def put_batch(tree: PyTree, mesh: Mesh, n_to: int) -> PyTree:
-    """Pad every leaf's leading axis to ``n_to`` (repeating row 0) and shard it on ``batch``."""
+    """Pad every leaf's leading axis to ``n_to`` (repeating row 0) and shard it on ``batch``.
+
+    Args:
+        tree: a pytree of arrays with the arm axis first.
+        mesh: the :func:`device_mesh`.
+        n_to: the padded batch size (a multiple of the mesh size, >= the leaves' leading size).
+
+    Returns:
+        The pytree of global arrays, sharded on their leading axis.
+    """
     sh = NamedSharding(mesh, P(BATCH))
 
     def put(x):
@@ -81,13 +117,28 @@ def put_batch(tree: PyTree, mesh: Mesh, n_to: int) -> PyTree:
 
 
 def put_shared(tree: PyTree, mesh: Mesh) -> PyTree:
-    """Replicate every leaf over the mesh."""
+    """Replicate every leaf over the mesh.
+
+    Args:
+        tree: a pytree of arrays.
+        mesh: the :func:`device_mesh`.
+
+    Returns:
+        The pytree of replicated global arrays.
+    """
     sh = NamedSharding(mesh, P())
     return jax.tree.map(lambda x: _global(np.asarray(x), sh), tree)
 
 
 def fetch(tree: PyTree) -> PyTree:
-    """Global arrays -> numpy on every process."""
+    """Global arrays -> numpy on every process.
+
+    Args:
+        tree: a pytree of (possibly sharded, multi-process) global arrays.
+
+    Returns:
+        The pytree of numpy arrays, the whole batch on every process.
+    """
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
@@ -98,7 +149,14 @@ def fetch(tree: PyTree) -> PyTree:
 
 
 def broadcast(x: np.ndarray) -> np.ndarray:
-    """Process 0's ``x`` on every process (``x`` itself in a single-process run)."""
+    """Process 0's ``x`` on every process (``x`` itself in a single-process run).
+
+    Args:
+        x: an array (its value on process 0 counts).
+
+    Returns:
+        Process 0's ``x`` as a numpy array.
+    """
     if jax.process_count() == 1:
         return x
     from jax.experimental import multihost_utils

@@ -24,7 +24,16 @@ from maic_jax import metrics, rollout
 
 def arm_table(acc: Mapping, flags: Mapping) -> dict[str, np.ndarray]:
     """Per-arm ``loss`` (mean squared joint goal error, the full protocol), the Table 1
-    metrics of :func:`maic_jax.metrics.arm_metrics` and the raw flags."""
+    metrics of :func:`maic_jax.metrics.arm_metrics` and the raw flags.
+
+    Args:
+        acc: ``Result.acc`` with the arm axis: error kind -> per-phase sums, each (A, 3).
+        flags: ``Result.flags``: each (A,).
+
+    Returns:
+        Column -> (A,) array: ``loss`` (rad^2), the metrics of the errors the controller provides,
+        ``n_bad_torque``, ``over_limit``, ``diverged`` and ``failed``.
+    """
     g = {k: np.asarray(v, np.float64) for k, v in acc["goal"].items()}
     with np.errstate(invalid="ignore", divide="ignore"):
         loss = np.where(g["n"][:, 0] > 0, g["sq"][:, 0] / g["n"][:, 0], np.nan)
@@ -45,7 +54,17 @@ def arm_table(acc: Mapping, flags: Mapping) -> dict[str, np.ndarray]:
 
 def summary(table: Mapping[str, np.ndarray], keys: Sequence[str] | None = None) -> dict:
     """Statistics of the arms that did not fail: n, n_failed, success rate, and per metric
-    mean / std / quantiles (None when no arm succeeded: never NaN from a failed arm)."""
+    mean / std / quantiles (None when no arm succeeded: never NaN from a failed arm).
+
+    Args:
+        table: an :func:`arm_table` (or any columns with ``failed``).
+        keys: the columns to summarise (default: ``loss`` and the goal, perception and ee metrics).
+
+    Returns:
+        ``n``, ``n_failed``, ``success_rate`` and, per key, ``mean``, ``std``, ``p05``,
+        ``median``, ``p95`` (None when no arm succeeded; a key missing from the table is left
+        out).
+    """
     failed = np.asarray(table["failed"], bool)
     ok = ~failed
     out: dict[str, Any] = {
@@ -78,7 +97,18 @@ def summary(table: Mapping[str, np.ndarray], keys: Sequence[str] | None = None) 
 
 
 def best_trial(table: Mapping[str, np.ndarray], key: str = "loss") -> int:
-    """Row index of the best (lowest ``key``) trial that did not fail."""
+    """Row index of the best (lowest ``key``) trial that did not fail.
+
+    Args:
+        table: an :func:`arm_table`.
+        key: the column to minimise.
+
+    Returns:
+        The row index.
+
+    Raises:
+        ValueError: every trial failed.
+    """
     v = np.where(np.asarray(table["failed"], bool), np.inf, np.asarray(table[key], np.float64))
     v = np.where(np.isfinite(v), v, np.inf)
     if not np.any(np.isfinite(v)):

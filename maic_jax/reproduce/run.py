@@ -1,0 +1,938 @@
+"""``maic reproduce``: the paper's Tables 1 and 2 as cells of many arms, resumable by cell.
+
+A *cell* is one controller in one experiment, run for N arms: arm 0 is the nominal
+experiment (exactly ``maic table --arms 1 --seed K``'s arm), arms 1..N-1 draw the
+experiment's disturbance around it (:mod:`maic_jax.reproduce.draws`). The protocol is the
+paper's by default (four goals held 20 s each; transient 0-10 s and steady 10-20 s after
+each switch); ``quick`` holds each goal 5 s (:func:`maic_jax.scenarios.quick`).
+
+Batching: as :mod:`maic_jax.experiments`, the experiments that share a plant structure run as
+one compiled rollout per controller (all but ``inertial``, whose bottle adds degrees of
+freedom), their cells' arms side by side; ``inertial`` passes its per-arm model (the drawn
+bottle) as a batched argument, the others the plant's model as
+:func:`maic_jax.rollout.model_arg` chooses for the backend.
+
+Resume: each finished cell is written to ``OUT/cells/<controller>__<experiment>.json``
+(per-arm metrics, drawn values, the error curve's quartiles over arms) with the hash of the
+run's configuration (:func:`run_config`: protocol, arms, seed, draw ranges, the scenarios'
+definitions, precision, backend and versions; not the lists of controllers and
+experiments, so a run can be extended). A rerun skips the cells already written with the
+same hash; a different configuration in the same folder is an error unless ``fresh``.
+Files are written atomically (a temporary file, then ``os.replace``).
+
+The statistics, rankings, verdicts and files are :mod:`maic_jax.reproduce.report`'s.
+
+One module for one concept, a resumable run: its configuration hash, the cell files that
+carry it, the batched runner that makes them and the command line that resumes them share
+one folder layout and one notion of "the same run".
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import shlex
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from maic_jax.reproduce import draws as draws_lib
+from maic_jax.reproduce.draws import DrawRanges
+
+#: version of the cell files and of the configuration they are hashed with
+FORMAT = 1
+#: the default controllers: Table 1's six, then Table 2's ablations
+DEFAULT_CONTROLLERS: tuple[str, ...] = (
+    "ic",
+    "aic",
+    "uaic",
+    "maic-gp",
+    "maic-vae",
+    "mpc",
+    "maic-gp-ablated",
+    "maic-vae-ablated",
+)
+DEFAULT_EXPERIMENTS: tuple[str, ...] = ("vanilla", "inertial", "constraint", "human", "noisy")
+DEFAULT_ARMS = 4
+DEFAULT_OUT = "runs/reproduce"
+#: the error curves keep at most this many time points (every k-th log tick)
+MAX_CURVE_POINTS = 2000
+#: log period of the rollouts, ticks (100 Hz at 1 kHz)
+LOG_EVERY = 10
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+class Cell(NamedTuple):
+    """One controller in one experiment, N arms.
+
+    Attributes:
+        controller: registry name.
+        experiment: scenario name.
+        arms: per-arm metrics, :func:`maic_jax.metrics.arm_metrics` keys -> (N,) (``failed``
+            bool).
+        draws: drawn quantity -> (N,) values (arm 0 nominal; empty for vanilla and noisy).
+        curve: ``t`` (T,) s and the quartiles ``q25``, ``median``, ``q75`` (T,) over the arms
+            that did not fail of the mean absolute joint goal error
+            ``e(t) = 1/7 sum_j |q_j(t) - q_goal,j(t)|`` [rad], at the log rate thinned to at
+            most :data:`MAX_CURVE_POINTS` points.
+        group: the experiments run in the same compiled rollout.
+        seconds: the group's ``build`` (draws, tracing, lowering), ``compile`` and ``run``
+            wall times (s).
+    """
+
+    controller: str
+    experiment: str
+    arms: dict[str, np.ndarray]
+    draws: dict[str, np.ndarray]
+    curve: dict[str, np.ndarray]
+    group: tuple[str, ...]
+    seconds: dict[str, float]
+
+    @property
+    def n_arms(self) -> int:
+        return int(np.asarray(self.arms["failed"]).size)
+
+
+class ReproductionResult(NamedTuple):
+    """What :func:`reproduce` made.
+
+    Attributes:
+        config: the hashed configuration (:func:`run_config`).
+        config_hash: its hash.
+        cells: controller -> experiment -> :class:`Cell`, in the order asked for.
+        analysis: statistics, rankings and verdicts (:class:`~maic_jax.reproduce.report.Analysis`).
+        run: facts of this invocation (command, device, wall time, cells run and resumed).
+        out: the output folder.
+        files: the files written (reports, CSV, figures).
+    """
+
+    config: dict
+    config_hash: str
+    cells: dict[str, dict[str, Cell]]
+    analysis: Any
+    run: dict
+    out: Path
+    files: tuple[Path, ...]
+
+
+# -- configuration ---------------------------------------------------------------------------
+
+
+def run_config(
+    *,
+    n_arms: int,
+    seed: int,
+    quick: bool,
+    duration_s: float | None,
+    ranges: DrawRanges,
+) -> dict:
+    """Everything that determines a cell's numbers besides its controller and experiment.
+
+    Args:
+        n_arms: arms per cell.
+        seed: the run's seed.
+        quick: the short protocol.
+        duration_s: simulated seconds (None: the whole protocol).
+        ranges: the draw ranges.
+
+    Returns:
+        A JSON-able dict (hashed by :func:`config_hash`).
+    """
+    import jax
+
+    import maic_jax
+    from maic_jax import scenarios as scen
+
+    return {
+        "format": FORMAT,
+        "n_arms": int(n_arms),
+        "seed": int(seed),
+        "quick": bool(quick),
+        "duration_s": None if duration_s is None else float(duration_s),
+        "log_every": LOG_EVERY,
+        "draw_ranges": {k: [float(x) for x in v] for k, v in ranges._asdict().items()},
+        "scenarios": {name: sc._asdict() for name, sc in scen.SCENARIOS.items()},
+        "precision": "float64" if jax.config.jax_enable_x64 else "float32",
+        "backend": jax.default_backend(),
+        "jax": jax.__version__,
+        "maic_jax": maic_jax.__version__,
+    }
+
+
+def config_hash(config: Mapping) -> str:
+    """A short stable hash (16 hex digits of SHA-256) of a JSON-able configuration.
+
+    Args:
+        config: as from :func:`run_config`.
+
+    Returns:
+        The hash.
+    """
+    text = json.dumps(config, sort_keys=True, default=list, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def check_inputs(
+    controllers: Sequence[str],
+    experiments: Sequence[str],
+    n_arms: int,
+    out: str | Path,
+    duration_s: float | None = None,
+    seed: int = 0,
+) -> Path:
+    """Validate a run's inputs before any work (one clear message each).
+
+    Args:
+        controllers: registry names (at least one).
+        experiments: scenario names (at least one).
+        n_arms: arms per cell (>= 1).
+        out: the output folder (made if missing; must be writable).
+        duration_s: simulated seconds, positive, or None.
+        seed: the seed, an integer in [0, 2^32).
+
+    Returns:
+        The output folder as a Path.
+
+    Raises:
+        ValueError: the first problem found.
+    """
+    from maic_jax import controllers as registry
+    from maic_jax import scenarios as scen
+
+    if isinstance(n_arms, bool) or not isinstance(n_arms, (int, np.integer)) or n_arms < 1:
+        raise ValueError(f"the number of arms (--arms) must be a positive integer, got {n_arms}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"the seed (--seed) must be an integer in [0, 2^32), got {seed}")
+    if not controllers:
+        raise ValueError("no controller asked for (--controllers)")
+    if not experiments:
+        raise ValueError("no experiment asked for (--scenarios)")
+    known = registry.names()
+    for c in controllers:
+        if c not in known:
+            raise ValueError(f"unknown controller {c!r}; choose from {', '.join(known)}")
+    for e in experiments:
+        if e not in scen.SCENARIOS:
+            raise ValueError(f"unknown experiment {e!r}; choose from {', '.join(scen.SCENARIOS)}")
+    for kind, names in (("controller", controllers), ("experiment", experiments)):
+        dup = sorted({n for n in names if list(names).count(n) > 1})
+        if dup:
+            raise ValueError(f"{kind} {dup[0]!r} asked for twice")
+    if duration_s is not None and not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"the duration must be a positive number of seconds, got {duration_s}")
+    out = Path(out)
+    _check_writable(out / "cells", out)
+    return out
+
+
+def _check_writable(path: Path, name: Path | None = None) -> None:
+    """Make ``path`` (and parents) and write a probe file in it, or raise ValueError."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-"):
+            pass
+    except OSError as e:
+        where = path if name is None else name
+        raise ValueError(f"output folder {where} is not writable: {e.strerror or e}") from None
+
+
+# -- the persistent compilation cache ---------------------------------------------------------
+
+
+def cache_dir() -> Path:
+    """The persistent compilation cache folder.
+
+    Returns:
+        ``$MAIC_JAX_CACHE``, else ``~/.cache/maic-jax/jax`` (it may not exist yet).
+    """
+    env = os.environ.get("MAIC_JAX_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "maic-jax" / "jax"
+
+
+def enable_compilation_cache(enabled: bool = True, min_compile_s: float = 0.5) -> Path | None:
+    """Turn JAX's persistent compilation cache on (in :func:`cache_dir`) or off.
+
+    Off when ``enabled`` is false or ``MAIC_JAX_NO_CACHE`` is set (not ``0``). A second run of
+    the same rollouts then loads their executables instead of compiling them; compiles
+    shorter than ``min_compile_s`` are not stored.
+
+    Args:
+        enabled: whether to use the cache.
+        min_compile_s: the shortest compile that is cached (s).
+
+    Returns:
+        The cache folder, or None when off (or the folder cannot be made).
+    """
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    if os.environ.get("MAIC_JAX_NO_CACHE", "0") not in ("", "0"):
+        enabled = False
+    path = cache_dir() if enabled else None
+    if path is not None:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            path = None  # a cache is an optimisation only
+    jax.config.update("jax_enable_compilation_cache", path is not None)
+    if path is not None:
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_s))
+    cc.reset_cache()  # settings changed after an earlier compile take effect
+    return path
+
+
+# -- cell files ------------------------------------------------------------------------------
+
+
+def cell_path(out: Path, controller: str, experiment: str) -> Path:
+    """Where a finished cell is stored.
+
+    Args:
+        out: the reproduction's output folder.
+        controller: the controller's registered name.
+        experiment: the experiment's name.
+
+    Returns:
+        ``out/cells/<controller>__<experiment>.json``.
+    """
+    return Path(out) / "cells" / f"{controller}__{experiment}.json"
+
+
+def _num_list(x: np.ndarray) -> list:
+    x = np.asarray(x)
+    if x.dtype == bool:
+        return [bool(v) for v in x]
+    if np.issubdtype(x.dtype, np.integer):
+        return [int(v) for v in x]
+    return [float(v) if np.isfinite(v) else None for v in x.astype(np.float64)]
+
+
+def _from_list(v: list) -> np.ndarray:
+    if v and all(isinstance(x, bool) for x in v):
+        return np.asarray(v, bool)
+    if v and all(isinstance(x, int) and not isinstance(x, bool) for x in v):
+        return np.asarray(v, np.int64)
+    return np.asarray([np.nan if x is None else x for x in v], np.float64)
+
+
+def cell_to_json(cell: Cell, hash_: str) -> dict:
+    """A cell as the JSON document of its file (NaN as null).
+
+    Args:
+        cell: the cell.
+        hash_: the run's configuration hash.
+
+    Returns:
+        The document.
+    """
+    return {
+        "format": FORMAT,
+        "config_hash": hash_,
+        "controller": cell.controller,
+        "experiment": cell.experiment,
+        "n_arms": cell.n_arms,
+        "group": list(cell.group),
+        "seconds": cell.seconds,
+        "arms": {k: _num_list(v) for k, v in cell.arms.items()},
+        "draws": {k: _num_list(v) for k, v in cell.draws.items()},
+        "curve": {k: _num_list(v) for k, v in cell.curve.items()},
+    }
+
+
+def cell_from_json(doc: Mapping) -> Cell:
+    """The inverse of :func:`cell_to_json`.
+
+    Args:
+        doc: a document written by :func:`cell_to_json`.
+
+    Returns:
+        The :class:`Cell`.
+    """
+    return Cell(
+        controller=doc["controller"],
+        experiment=doc["experiment"],
+        arms={k: _from_list(v) for k, v in doc["arms"].items()},
+        draws={k: _from_list(v) for k, v in doc["draws"].items()},
+        curve={k: _from_list(v) for k, v in doc["curve"].items()},
+        group=tuple(doc["group"]),
+        seconds=dict(doc["seconds"]),
+    )
+
+
+def write_atomic(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and
+    ``os.replace`` (a reader never sees a partial file).
+
+    Args:
+        path: the destination.
+        text: the contents.
+
+    Returns:
+        ``path``.
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's 0600 -> what open() would have made
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _prepare_out(out: Path, config: dict, hash_: str, fresh: bool) -> None:
+    """Check ``out`` against this configuration; with ``fresh`` drop every cell there."""
+    cfg_file = out / "config.json"
+    cells = sorted((out / "cells").glob("*.json"))
+    old = None
+    if cfg_file.exists():
+        try:
+            old = json.loads(cfg_file.read_text())["hash"]
+        except (OSError, ValueError, KeyError, TypeError):
+            old = "unreadable"
+    else:
+        for f in cells:
+            try:
+                h = json.loads(f.read_text()).get("config_hash")
+            except (OSError, ValueError, AttributeError):
+                h = "unreadable"
+            if h != hash_:
+                old = h
+                break
+    if old is not None and old != hash_ and not fresh:
+        raise ValueError(
+            f"{out} holds a run with another configuration (hash {old}, this run {hash_}: "
+            "arms, seed, protocol, draw ranges, precision or versions differ); pass "
+            "--fresh to discard its cells, or choose another --out"
+        )
+    if fresh:
+        for f in cells:
+            f.unlink()
+        (out / "invocations.jsonl").unlink(missing_ok=True)
+    write_atomic(cfg_file, json.dumps({"hash": hash_, "config": config}, indent=1, default=list))
+
+
+def _log_invocation(out: Path, run: Mapping) -> list[dict]:
+    """Append this invocation to ``out/invocations.jsonl``; returns every logged one."""
+    path = out / "invocations.jsonl"
+    entry = {
+        "command": run["command"],
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "device": run["device"],
+        "wall_s": round(run["wall_s"], 1),
+        "cells_run": len(run["cells_run"]),
+        "cells_resumed": len(run["cells_resumed"]),
+    }
+    with path.open("a", encoding="utf-8") as f:
+        f.write(json.dumps(entry) + "\n")
+    entries = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            entries.append(json.loads(line))
+        except ValueError:
+            continue  # a line cut by a crash
+    return entries
+
+
+def _load_cells(
+    out: Path, controllers: Sequence[str], experiments: Sequence[str], hash_: str
+) -> dict[tuple[str, str], Cell]:
+    done = {}
+    for c in controllers:
+        for e in experiments:
+            path = cell_path(out, c, e)
+            if not path.exists():
+                continue
+            try:
+                doc = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue  # unreadable: run it again
+            if doc.get("config_hash") == hash_ and doc.get("format") == FORMAT:
+                done[(c, e)] = cell_from_json(doc)
+    return done
+
+
+# -- rollouts --------------------------------------------------------------------------------
+
+
+def arm_curves(logs: Mapping, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-arm mean absolute joint goal error at the log rate.
+
+    ``e_a(t) = 1/7 sum_j |q_aj(t) - q_goal,j(t)|``, the goal that of the log tick's segment.
+
+    Args:
+        logs: batched rollout logs: ``t`` (A, T), ``q`` (A, T, 7), ``goal`` (A, T) int.
+        goals: (G, 7) the goal sequence [rad].
+
+    Returns:
+        ``(t (T,), e (A, T))``.
+    """
+    q = np.asarray(logs["q"], np.float64)
+    seg = np.asarray(logs["goal"])
+    return np.asarray(logs["t"], np.float64)[0], np.abs(q - goals[seg]).mean(axis=-1)
+
+
+def curve_quartiles(t: np.ndarray, e: np.ndarray, failed: np.ndarray) -> dict[str, np.ndarray]:
+    """Quartiles over the arms that did not fail, thinned to :data:`MAX_CURVE_POINTS`.
+
+    Args:
+        t: (T,) times [s].
+        e: (A, T) per-arm errors.
+        failed: (A,) bool.
+
+    Returns:
+        ``t``, ``q25``, ``median``, ``q75``, each (T',); NaN quartiles when every arm failed.
+    """
+    stride = max(1, math.ceil(t.size / MAX_CURVE_POINTS))
+    ok = e[~np.asarray(failed, bool)]
+    if ok.shape[0]:
+        q25, med, q75 = np.quantile(ok, [0.25, 0.5, 0.75], axis=0)
+    else:
+        q25 = med = q75 = np.full(t.shape, np.nan)
+    return {"t": t[::stride], "q25": q25[::stride], "median": med[::stride], "q75": q75[::stride]}
+
+
+def run_group(
+    controller,
+    params,
+    scs: Sequence,
+    *,
+    n_arms: int,
+    seed: int,
+    duration_s: float | None,
+    ranges: DrawRanges,
+) -> dict[str, Cell]:
+    """Run the cells of one controller on experiments of one plant structure, one batch.
+
+    The batch holds ``len(scs) * n_arms`` arms, experiment-major. A model batched per arm
+    (the bottle's draws) is passed with its ``in_axes``; otherwise the plant's model as
+    :func:`maic_jax.rollout.model_arg` picks.
+
+    Args:
+        controller: the :class:`~maic_jax.types.Controller`.
+        params: its params (validated).
+        scs: the scenarios (as run: after ``quick``), one plant structure and timing.
+        n_arms: arms per cell.
+        seed: the run's seed.
+        duration_s: simulated seconds (None: the whole protocol).
+        ranges: the draw ranges.
+
+    Returns:
+        experiment -> :class:`Cell`.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from maic_jax import experiments, metrics, rollout
+    from maic_jax import scenarios as scen
+
+    t0 = time.perf_counter()
+    plant = scen.build_plant(scs[0])
+    dtype = plant.model.opt.timestep.dtype
+    camera = experiments._camera_for(controller, plant)
+    tm = rollout.timing(scs[0], plant.dt, duration_s, LOG_EVERY, block=controller.slow_every)
+    drawn = [draws_lib.draw_arms(sc, plant, n_arms, seed, ranges) for sc in scs]
+    dist = jax.tree.map(lambda *x: jnp.concatenate(x), *(d.dist for d in drawn))
+    keys = jnp.concatenate([d.keys for d in drawn])
+    axes = None
+    model = rollout.model_arg(plant)
+    if any(d.model is not None for d in drawn):
+        axes = draws_lib.model_in_axes(plant.model)
+        models = [plant.model if d.model is None else d.model for d in drawn]
+
+        def stack(ax, *xs):
+            if ax is None:
+                return xs[0]
+            return jnp.concatenate(
+                [x if m is not plant.model else jnp.broadcast_to(x, (n_arms,) + x.shape)
+                 for x, m in zip(xs, models, strict=True)]
+            )  # fmt: skip
+
+        model = jax.tree.map(stack, axes, *models, is_leaf=lambda x: x is None)
+    goals = rollout.make_goals(scs[0], controller.senses, dtype, camera)
+    runner = rollout.make_runner(plant, controller, tm, camera=camera, model_in_axes=axes, log=True)
+    args = (params, dist, keys, model, goals, jnp.asarray(scs[0].start, dtype))
+    lowered = runner.lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    res = jax.device_get(compiled(*args)._replace(final_ctrl=None))
+    t3 = time.perf_counter()
+    seconds = {"build": t1 - t0, "compile": t2 - t1, "run": t3 - t2}
+    group = tuple(sc.name for sc in scs)
+    out = {}
+    for i, (sc, d) in enumerate(zip(scs, drawn, strict=True)):
+        sl = slice(i * n_arms, (i + 1) * n_arms)
+        pick = lambda tree, sl=sl: jax.tree.map(lambda x: np.asarray(x)[sl], tree)  # noqa: E731
+        per_arm = metrics.arm_metrics(pick(res.acc), pick(res.flags))
+        t, e = arm_curves(pick(res.logs), sc.goals_array)
+        out[sc.name] = Cell(
+            controller=controller.name,
+            experiment=sc.name,
+            arms={k: np.asarray(v) for k, v in per_arm.items()},
+            draws=dict(d.values),
+            curve=curve_quartiles(t, e, per_arm["failed"]),
+            group=group,
+            seconds=seconds,
+        )
+    return out
+
+
+def _protocol(experiments: Sequence[str], quick: bool) -> list:
+    from maic_jax import scenarios as scen
+
+    scs = [scen.get(e) for e in experiments]
+    return [scen.quick(s) for s in scs] if quick else scs
+
+
+def _run_cells(
+    pending: Sequence[tuple[str, str]],
+    *,
+    quick: bool,
+    n_arms: int,
+    seed: int,
+    duration_s: float | None,
+    ranges: DrawRanges,
+    workers: int,
+    on_cells: Callable[[dict[str, Cell], float], None],
+) -> None:
+    """Run the pending cells, grouped by controller and plant structure, ``workers`` jobs at a
+    time (tracing holds the GIL, XLA's compiles and runs release it); ``on_cells`` gets each
+    job's cells (in the calling thread) as it finishes."""
+    from maic_jax import controllers as registry
+    from maic_jax import experiments as exp_lib
+
+    by_ctrl: dict[str, list[str]] = {}
+    for c, e in pending:
+        by_ctrl.setdefault(c, []).append(e)
+    jobs = []
+    for name, exps in by_ctrl.items():
+        ctrl = registry.get(name)
+        p = ctrl.default_params()
+        if ctrl.validate is not None:
+            p = ctrl.validate(p)
+        jobs += [(ctrl, p, g) for g in exp_lib._group(_protocol(exps, quick))]
+
+    def job(ctrl, p, group):
+        t0 = time.perf_counter()
+        cells = run_group(
+            ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s, ranges=ranges
+        )
+        return cells, time.perf_counter() - t0
+
+    def cost(i):  # image controllers first, then bigger groups: no core idles at the end
+        ctrl, _, group = jobs[i]
+        return ("image" not in ctrl.senses, -len(group), i)
+
+    pool = ThreadPoolExecutor(max_workers=max(1, workers))
+    try:
+        futures = {pool.submit(job, *jobs[i]): i for i in sorted(range(len(jobs)), key=cost)}
+        for fut in as_completed(futures):
+            cells, seconds = fut.result()
+            on_cells(cells, seconds)
+    finally:  # on an error or interrupt, jobs not yet started are dropped
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+# -- the entry point -------------------------------------------------------------------------
+
+
+def device_description() -> str:
+    """The device JAX runs on, in words.
+
+    Returns:
+        E.g. ``"2-core CPU (x86_64, AMD EPYC ...)"``, or the GPU's kind.
+    """
+    import platform
+
+    import jax
+
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        model = ""
+        try:
+            for line in Path("/proc/cpuinfo").read_text().splitlines():
+                if line.startswith("model name"):
+                    model = ", " + line.split(":", 1)[1].strip()
+                    break
+        except OSError:
+            pass
+        return f"{os.cpu_count()}-core CPU ({platform.machine()}{model})"
+    n = jax.device_count()
+    return f"{d.device_kind}" + (f" (x{n}; the run uses one)" if n > 1 else "")
+
+
+def reproduce(
+    controllers: Sequence[str] | None = None,
+    scenarios: Sequence[str] | None = None,
+    *,
+    n_arms: int = DEFAULT_ARMS,
+    seed: int = 0,
+    out: str | Path = DEFAULT_OUT,
+    quick: bool = False,
+    duration_s: float | None = None,
+    ranges: DrawRanges = DrawRanges(),
+    fresh: bool = False,
+    cache: bool = True,
+    docs: str | Path | None = None,
+    workers: int = 2,
+    progress: Callable[[str], None] | None = None,
+    command: str | None = None,
+) -> ReproductionResult:
+    """Run (or resume) every controller x experiment cell and write the report.
+
+    Writes into ``out``: ``cells/*.json`` (as each finishes), ``config.json``,
+    ``reproduction.md``, ``reproduction.json``, ``arms.csv`` and the figures
+    (:func:`maic_jax.reproduce.report.write_all`). Inputs are checked before any work.
+
+    Args:
+        controllers: registry names (default :data:`DEFAULT_CONTROLLERS`).
+        scenarios: experiments (default :data:`DEFAULT_EXPERIMENTS`).
+        n_arms: arms per cell N (arm 0 the nominal experiment).
+        seed: the seed K of the disturbances and arm keys.
+        out: output folder.
+        quick: the short protocol (goals held 5 s).
+        duration_s: simulated seconds (None: the whole protocol), e.g. for tests.
+        ranges: the draw ranges of arms 1..N-1.
+        fresh: discard the cells in ``out`` (of any configuration) and run every cell.
+        cache: use JAX's persistent compilation cache (:func:`enable_compilation_cache`).
+        docs: also write ``docs/reproduction.md`` with its figures in ``docs/img/``.
+        workers: rollouts built and run at once (threads); the numbers do not depend on it.
+        progress: called with a line per finished group.
+        command: the command line shown in the report (default: this function's call).
+
+    Returns:
+        The :class:`ReproductionResult`.
+
+    Raises:
+        ValueError: bad input, an unwritable ``out``, or another configuration in ``out``.
+    """
+    from maic_jax.reproduce import report
+
+    controllers = list(DEFAULT_CONTROLLERS if controllers is None else controllers)
+    scenarios = list(DEFAULT_EXPERIMENTS if scenarios is None else scenarios)
+    out = check_inputs(controllers, scenarios, n_arms, out, duration_s, seed)
+    draws_lib.check_ranges(ranges)
+    if docs is not None:
+        _check_writable(Path(docs) / "img")
+    t_start = time.perf_counter()
+    cache_path = enable_compilation_cache(cache)
+    config = run_config(n_arms=n_arms, seed=seed, quick=quick, duration_s=duration_s, ranges=ranges)
+    hash_ = config_hash(config)
+    _prepare_out(out, config, hash_, fresh)
+    if command is None:
+        command = (
+            f"reproduce({controllers}, {scenarios}, n_arms={n_arms}, seed={seed}, "
+            f"out={str(out)!r}, quick={quick}"
+            + (f", duration_s={duration_s}" if duration_s is not None else "")
+            + ")"
+        )
+
+    done = _load_cells(out, controllers, scenarios, hash_)
+    resumed = sorted(f"{c}/{e}" for c, e in done)
+    pending = [(c, e) for c in controllers for e in scenarios if (c, e) not in done]
+    if progress and done:
+        progress(f"resuming: {len(done)} cell(s) already in {out / 'cells'}")
+
+    def on_cells(cells: dict[str, Cell], seconds: float) -> None:
+        for e, cell in cells.items():
+            write_atomic(cell_path(out, cell.controller, e), json.dumps(cell_to_json(cell, hash_)))
+            done[(cell.controller, e)] = cell
+        if progress:
+            name = next(iter(cells.values())).controller
+            progress(
+                f"[{len(done)}/{len(controllers) * len(scenarios)}] {name}: "
+                f"{', '.join(cells)} ({seconds:.1f} s)"
+            )
+
+    _run_cells(
+        pending,
+        quick=quick,
+        n_arms=n_arms,
+        seed=seed,
+        duration_s=duration_s,
+        ranges=ranges,
+        workers=workers,
+        on_cells=on_cells,
+    )
+    cells = {c: {e: done[(c, e)] for e in scenarios} for c in controllers}
+    analysis = report.analyse(cells)
+    import jax
+
+    run = {
+        "command": command,
+        "device": device_description(),
+        "backend": jax.default_backend(),
+        "precision": config["precision"],
+        "wall_s": time.perf_counter() - t_start,
+        "cells_run": [f"{c}/{e}" for c, e in pending],
+        "cells_resumed": resumed,
+        "compilation_cache": None if cache_path is None else str(cache_path),
+        "date": time.strftime("%Y-%m-%d"),
+        "out": str(out),
+    }
+    run["invocations"] = _log_invocation(out, run)
+    files = report.write_all(
+        out, config=config, config_hash=hash_, cells=cells, analysis=analysis, run=run,
+        docs=docs,
+    )  # fmt: skip
+    return ReproductionResult(config, hash_, cells, analysis, run, out, tuple(files))
+
+
+# -- the command line ------------------------------------------------------------------------
+
+
+def _csv(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def canonical_command(args: argparse.Namespace) -> str:
+    """The command line of parsed ``maic reproduce`` arguments (what the report shows).
+
+    Args:
+        args: the parsed arguments.
+
+    Returns:
+        ``maic reproduce --arms N ...`` with the options that change the numbers or files.
+    """
+    parts = ["maic", "reproduce", "--arms", str(args.arms)]
+    for flag, value in (("--controllers", args.controllers), ("--scenarios", args.scenarios)):
+        if value:
+            parts += [flag, ",".join(_csv(value))]
+    if args.seed:
+        parts += ["--seed", str(args.seed)]
+    parts += ["--out", str(args.out)]
+    if args.quick:
+        parts.append("--quick")
+    if args.duration is not None:
+        parts += ["--duration", f"{args.duration:g}"]
+    if args.docs:
+        parts += ["--docs", str(args.docs)]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """``maic reproduce``: run or resume the cells, print where the report is.
+
+    Args:
+        args: the options parsed by the parser of :func:`add_cli`.
+
+    Returns:
+        The exit status (0; errors raise ``ValueError``, which ``maic`` prints as one line).
+    """
+    from maic_jax import precision
+
+    precision.configure()
+
+    def progress(msg: str) -> None:
+        print(f"maic reproduce: {msg}", file=sys.stderr, flush=True)
+
+    try:
+        res = reproduce(
+            _csv(args.controllers) if args.controllers else None,
+            _csv(args.scenarios) if args.scenarios else None,
+            n_arms=args.arms,
+            seed=args.seed,
+            out=args.out,
+            quick=args.quick,
+            duration_s=args.duration,
+            fresh=args.fresh,
+            cache=not args.no_cache,
+            docs=args.docs,
+            progress=progress,
+            command=canonical_command(args),
+        )
+    except KeyboardInterrupt:
+        print(
+            f"maic reproduce: interrupted; the finished cells stay in {Path(args.out) / 'cells'}"
+            ", and the same command resumes",
+            file=sys.stderr,
+            flush=True,
+        )
+        os._exit(130)  # a rollout still running in a worker thread would hold up the exit
+    counts = {}
+    for v in res.analysis.verdicts:
+        counts[v.outcome] = counts.get(v.outcome, 0) + 1
+    summary = ", ".join(f"{n} {k}" for k, n in counts.items())
+    print(
+        f"wrote {res.out / 'reproduction.md'} ({len(res.run['cells_run'])} cell(s) run, "
+        f"{len(res.run['cells_resumed'])} resumed, {res.run['wall_s']:.0f} s; verdicts: "
+        f"{summary})",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+
+
+def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``reproduce`` subcommand to the ``maic`` command line.
+
+    Args:
+        subparsers: the ``maic`` parser's subparsers.
+
+    Returns:
+        The ``reproduce`` subparser.
+    """
+    p = subparsers.add_parser(
+        "reproduce",
+        help="the paper's Tables 1-2 over many arms: statistics, verdicts, report",
+        description=(
+            "Run every controller x experiment cell for N arms (arm 0 the nominal experiment, "
+            "arms 1..N-1 drawn around it), with bootstrap intervals, rankings against the "
+            "paper's, the claims' verdicts and a markdown report. Resumes by cell. See "
+            "docs/reproduction.md."
+        ),
+    )
+    p.add_argument(
+        "--arms", type=_int, default=DEFAULT_ARMS, help=f"arms per cell (default {DEFAULT_ARMS})"
+    )
+    p.add_argument(
+        "--controllers", default=None, help="comma list (default: all eight, with the ablations)"
+    )
+    p.add_argument("--scenarios", default=None, help="comma list (default: all five)")
+    p.add_argument("--seed", type=_int, default=0, help="seed of the draws and arm keys")
+    p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
+    p.add_argument("--quick", action="store_true", help="short protocol: goals held 5 s")
+    p.add_argument(
+        "--duration", type=_float, default=None,
+        help="seconds to simulate (default: the whole protocol; for tests)",
+    )  # fmt: skip
+    p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="discard the cells in --out (also another configuration's) and run every cell",
+    )
+    p.add_argument(
+        "--docs", default=None,
+        help="also write DIR/reproduction.md with its figures in DIR/img/ (e.g. docs)",
+    )  # fmt: skip
+    p.set_defaults(func=cmd_reproduce)
+    return p
