@@ -244,6 +244,15 @@ def _rows_table(res):
     }
 
 
+def _rows_reproduce(res):
+    walls = [i.get("wall_s") for i in res.get("invocations", [])]
+    yield {
+        "arms/cell": res.get("arms_per_cell"),
+        "cells": f"{res.get('cells_done', res.get('cells'))}/{res.get('cells')}",
+        "wall s per invocation": ", ".join(f"{w:.4g}" for w in walls if w is not None) or None,
+    }
+
+
 def _rows_generic(res):
     row = {k: v for k, v in res.items() if isinstance(v, (int, float, str)) and k not in _META}
     yield dict(list(row.items())[:10])
@@ -260,6 +269,7 @@ ROWS: dict[str, Callable] = {
     "mpc": _rows_mpc,
     "mvae_train": _rows_mvae_train,
     "plant": _rows_plant,
+    "reproduce": _rows_reproduce,
     "step_latency": _rows_step_latency,
     "sweeps": _rows_sweeps,
     "table": _rows_table,
