@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import Any
 
 import griffe
@@ -17,44 +18,12 @@ import griffe
 ROLE = re.compile(r":(?:py:)?(?:func|meth|class|mod|data|attr|obj|exc|const):`(~?)([^`<]+)`")
 LITERAL = re.compile(r"(\S)::\n(\s*\n)")
 
-#: modules with a page in docs/api (their public members are rendered)
+#: modules with a page in docs/api (their public members are rendered): read from the
+#: pages' ``::: module`` blocks, so the API pages are the one list
 DOCUMENTED = {
-    "maic_jax.free_energy",
-    "maic_jax.types",
-    "maic_jax.controllers",
-    "maic_jax.controllers.aic",
-    "maic_jax.controllers.uaic",
-    "maic_jax.controllers.impedance",
-    "maic_jax.controllers.maic_gp",
-    "maic_jax.controllers.maic_vae",
-    "maic_jax.controllers.mpc",
-    "maic_jax.controllers.validation",
-    "maic_jax.controllers.online_precision",
-    "maic_jax.plant",
-    "maic_jax.scenarios",
-    "maic_jax.rollout",
-    "maic_jax.metrics",
-    "maic_jax.sweep",
-    "maic_jax.sweep.problem",
-    "maic_jax.sweep.batch",
-    "maic_jax.sweep.sharding",
-    "maic_jax.sweep.tables",
-    "maic_jax.sweep.monte_carlo",
-    "maic_jax.sweep.chunked_csv",
-    "maic_jax.sweep.params_files",
-    "maic_jax.sweep.gradients",
-    "maic_jax.export",
-    "maic_jax.export_loader",
-    "maic_jax.senses.gp",
-    "maic_jax.senses.mvae",
-    "maic_jax.senses.camera",
-    "maic_jax.reproduce",
-    "maic_jax.reproduce.run",
-    "maic_jax.reproduce.draws",
-    "maic_jax.reproduce.report",
-    "maic_jax.reproduce.paper",
-    "maic_jax.reproduce.statistics",
-    "maic_jax.reproduce.verdicts",
+    m.group(1)
+    for page in (Path(__file__).resolve().parent / "api").rglob("*.md")
+    for m in re.finditer(r"^::: ([\w.]+)", page.read_text(), re.M)
 }
 #: packages whose pages list no members (their names are re-exports)
 NO_MEMBERS = {"maic_jax.sweep", "maic_jax.reproduce"}
