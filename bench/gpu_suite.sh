@@ -29,6 +29,10 @@
 #   mvae_train     a 50k image set made with the in-loop camera, the full MVAE trained on it
 #                  (mvae_train), its figures, and bench.vae with that checkpoint
 #   inertial_solver  the bottle plant's constraint solve, capped against MuJoCo's default
+#   xla_flags      XLA:GPU command buffers (CUDA graphs) with and without the loops against the
+#                  closed loop's per-tick latency, inertial and vanilla plants, 256 arms
+#                  (bench/xla_flags.py, one process per flag set; xla_flags-gpu.json)
+#   mpaif          the MPAIF plan latency, single arm and batched (mpaif)
 #   reproduce      `maic reproduce --arms 256` with the full MVAE (checkpoints/mvae-full) into
 #                  runs/repro-gpu256 and docs/, time-boxed; a rerun resumes by cell (carry
 #                  runs/repro-gpu256); OUT/reproduce.tgz holds the folder and the docs, and
@@ -77,7 +81,7 @@ case $part in
   latency|mvae_train)
     if [ ${#flags[@]} -gt 0 ]; then echo "gpu_suite: $part takes no bench flags" >&2; exit 2; fi ;;
   plant|closed_loop|aic_ratio|memory_limit|arm_chunks|compile|loop_overhead|sweeps|gain_search) ;;
-  inertial_solver|reproduce) ;;
+  inertial_solver|reproduce|xla_flags|mpaif) ;;
   a) echo "gpu_suite: part a is now 'latency'" >&2; exit 2 ;;
   b) echo "gpu_suite: part b is now 'plant' and 'closed_loop'" >&2; exit 2 ;;
   c|search) echo "gpu_suite: part $part is now 'gain_search'" >&2; exit 2 ;;
@@ -157,9 +161,15 @@ loop_overhead) run "${box:-200}" loop_overhead "${flags[@]}" ;;
 sweeps) run "${box:-150}" sweeps "${flags[@]}" ;;
 gain_search) run "${box:-540}" gain_search "${flags[@]}" ;;
 inertial_solver) run "${box:-240}" inertial_solver "${flags[@]}" ;;
+mpaif) run "${box:-150}" mpaif "${flags[@]}" ;;
+xla_flags)
+  echo "== xla_flags ($(date +%T))"
+  timeout "${box:-540}" python3 -m bench.xla_flags --out "$r" "${flags[@]}"
+  rm -f "$r"/q_*.npy; pack
+  ;;
 reproduce)
   echo "== maic reproduce --arms 256 ($(date +%T))"
-  MAIC_JAX_MVAE=checkpoints/mvae-full timeout "${box:-540}" python3 -m maic_jax.cli reproduce \
+  MAIC_JAX_MVAE=checkpoints/mvae-full timeout "${box:-560}" python3 -m maic_jax.cli reproduce \
     --arms 256 --out runs/repro-gpu256 --docs docs "${flags[@]}" 2>&1 | grep -v Delay
   tar czf "$out/reproduce.tgz" runs/repro-gpu256 docs/reproduction.md docs/img/repro_*.png
   ;;

@@ -1,4 +1,4 @@
-"""MPAIF (issue 49): plan latency, and the tick between plans against the AIC's.
+"""MPAIF: plan latency, and the tick between plans against the AIC's.
 
 - ``single`` / ``single_gp``: one arm, ``jax.jit(slow_step)`` of ``mpaif`` / ``mpaif-gp`` (one
   plan: shifted warm start, ``n_steps`` damped Newton steps over K knots), called in a loop

@@ -180,6 +180,35 @@ def _rows_mpc(res):
         }
 
 
+def _rows_mpaif(res):
+    period = res.get("budget", {}).get("plan_period_ms")
+    for name, key in (("mpaif", "single"), ("mpaif-gp", "single_gp")):
+        d = res.get(key)
+        if d:
+            yield {
+                "case": f"{name} plan, 1 arm",
+                "ms (median)": d.get("median_ms"),
+                "ms (p90)": d.get("p90_ms"),
+                "share of the plan period": d["median_ms"] / period if period else None,
+                "compile s": d.get("compile_s"),
+            }
+    for arms, b in res.get("batched", {}).items():
+        yield {
+            "case": f"mpaif plans, {arms} arms",
+            "ms (median)": b.get("median_ms"),
+            "ms (p90)": b.get("p90_ms"),
+            "plans/s": b.get("plans_per_s"),
+            "compile s": b.get("compile_s"),
+        }
+    tick = res.get("tick", {})
+    if tick:
+        yield {
+            "case": "mpaif tick between plans",
+            "us (median)": tick.get("mpaif", {}).get("median_us"),
+            "x AIC tick": tick.get("ratio_median"),
+        }
+
+
 def _rows_sweeps(res):
     for r in res.get("rows", []):
         yield {
@@ -298,6 +327,7 @@ ROWS: dict[str, Callable] = {
     "gp": _rows_gp,
     "inertial_solver": _rows_inertial_solver,
     "loop_overhead": _rows_loop_overhead,
+    "mpaif": _rows_mpaif,
     "mpc": _rows_mpc,
     "mvae_train": _rows_mvae_train,
     "plant": _rows_plant,
@@ -352,6 +382,11 @@ def _baseline(module: str, res: dict) -> str | None:
         return (
             f"the same plans with `jax.scipy.linalg`; one plan {res['single']['median_ms']:.3g}"
             f" ms, {res['single_speedup_vs_lapack']:.3g}x the `jax.scipy.linalg` plan's speed"
+        )
+    if module == "mpaif" and "aic" in res.get("tick", {}):
+        return (
+            f"the AIC's jitted tick, {_num(res['tick']['aic'].get('median_us'))} us (median); "
+            f"plans are made every {_num(res.get('budget', {}).get('plan_period_ms'))} ms"
         )
     if module == "step_latency" and "dispatch_floor" in res:
         floors = [("a jitted `x + 1`", "dispatch_floor"), ("the tick's", "dispatch_floor_tick")]

@@ -1,4 +1,4 @@
-"""MPAIF (maic_jax.controllers.mpaif): the plan's objective decreases over its Newton steps,
+"""MPAIF (maic_jax.controllers.mpaif): the plan's objective decreases over its Gauss-Newton steps,
 H -> 0 is the AIC's step bit for bit, batched plans equal single-arm ones, bad readings hold
 the last plan and the torque stays finite and within the limits."""
 
@@ -136,3 +136,21 @@ def test_the_gp_variant_plans_and_steps():
     s, tau = jax.jit(mpaif.step)(p, s, obs, goal)
     assert np.all(np.isfinite(np.asarray(tau)))
     assert np.all(np.abs(np.asarray(tau)) <= panda.TAU_MAX)
+
+
+@pytest.mark.parametrize("variant", ["mpaif", "mpaif-gp"])
+def test_the_gauss_newton_residuals_are_the_objective_and_its_gradient(variant):
+    """|r|^2 = G, and 2 J^T r = jax.grad(G) (the GP rows' chain rule through the imagined
+    joints included), at a plan that is not the minimiser."""
+    from maic_jax import kinematics
+
+    p = mpaif.gp_params() if variant == "mpaif-gp" else mpaif.default_params()
+    gp = variant == "mpaif-gp"
+    goal = Goal(q=GOAL.q, ee=kinematics.flange_position(GOAL.q) if gp else None)
+    u = jnp.asarray(np.random.default_rng(0).normal(0, 2.0, (p.n_knots, 7)))
+    dq0 = jnp.full((7,), 0.1)
+    r, jac = jax.jit(mpaif._residuals)(p, Q0, dq0, goal, u.reshape(-1))
+    g_ref = jax.grad(lambda v: mpaif.objective(p, Q0, dq0, goal, v))(u).reshape(-1)
+    g_gn = 2.0 * np.asarray(jac).T @ np.asarray(r)
+    assert np.isclose(float(r @ r), float(mpaif.objective(p, Q0, dq0, goal, u)), rtol=1e-10)
+    np.testing.assert_allclose(g_gn, np.asarray(g_ref), rtol=1e-8, atol=1e-9)

@@ -199,6 +199,7 @@ def test_another_configuration_in_the_folder_is_refused(full_run, capsys):
         (["--scenarios", "vanilla,space"], "unknown experiment 'space'"),
         (["--duration", "-1"], "duration"),
         (["--seed", "-1"], "--seed"),
+        (["--workers", "0"], "--workers"),
     ],
 )
 def test_bad_input_gives_one_line_before_work(extra, words, tmp_path, capsys):

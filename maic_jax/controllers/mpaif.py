@@ -6,7 +6,7 @@ Two rates, as MAIC-VAE's camera and the MPC's replanning (``slow_every`` = M = 2
 
 - every M ticks :func:`slow_step` plans a torque offset u = (u_0 .. u_{K-1}) (K, 7),
   piecewise constant over K knots of h = H / K seconds spanning the horizon H (defaults:
-  H = 1 s, K = 10), by warm-started damped Newton steps (:func:`plan`; for this
+  H = 1 s, K = 10), by warm-started damped Gauss-Newton steps (:func:`plan`; for this
   linear-quadratic problem one undamped step is the exact minimiser, the iLQR step) on the
   expected free energy G(u) below;
 - every tick :func:`step` runs the AIC's belief and action flows
@@ -39,11 +39,11 @@ Approximations, all of them:
    ambiguity (the expected entropy of the readings) does not depend on u and is dropped;
    its risk is the precision-weighted squared distance of the predicted states from the
    preferred (goal) state, and the action cost is a Gaussian prior on the offset.
-4. The optimiser runs ``n_steps`` Newton steps from a warm start (the previous plan
+4. The optimiser runs ``n_steps`` Gauss-Newton steps from a warm start (the previous plan
    shifted by one knot, the last knot repeated). For ``mpaif`` G is quadratic and one
-   step is exact whatever the warm start; for ``mpaif-gp`` the GP term makes it one Newton
-   step on a non-quadratic G (a real-time iteration: the warm start carries the earlier
-   plans' work).
+   step is exact whatever the warm start; for ``mpaif-gp`` the GP term makes it one
+   Gauss-Newton step on a non-quadratic G (the GP's curvature dropped; a real-time
+   iteration: the warm start carries the earlier plans' work).
 5. The plan starts from the belief, not the readings: the imagined rollout is of the
    generative model, whose state is (mu, mu'), so the AIC's perception filters the sensor
    noise before the plan acts on it. The feedback the plan implies is then a PD law on the
@@ -63,7 +63,7 @@ end-effector sense g_ee (the GP's posterior mean, :mod:`maic_jax.senses.gp`), we
 ``use_ee / var_ee``, toward the goal's flange position ``goal.ee``, and runs MAIC-GP's flows
 (:mod:`maic_jax.controllers.maic_gp`) in :func:`step`.
 
-H -> 0 (``horizon`` = 0) makes h = 0, so G = 0 and every gradient is exactly zero: the Newton
+H -> 0 (``horizon`` = 0) makes h = 0, so G = 0 and every gradient is exactly zero: the
 step is then never accepted (a zero Hessian: no finite step lowers G = 0), the plan stays
 at its start (zeros from :func:`init`) and
 :func:`step` is the AIC's step bit for bit. So are ``n_steps`` = 0 and ``n_knots`` = 0.
@@ -110,8 +110,8 @@ class Params:
     """MPAIF parameters: the AIC's (variances, rates, ``dt``), then the plan's.
 
     horizon: H (s), >= 0. inertia: m (kg m^2), scalar or (7,). w_u: lambda (1/Nm^2), the
-    action cost. damping: delta >= 0, the Newton step's Levenberg damping (units of
-    G / Nm^2). n_knots: K (static). n_steps: Newton steps per plan (static).
+    action cost. damping: delta >= 0, the Gauss-Newton step's Levenberg damping (units of
+    G / Nm^2). n_knots: K (static). n_steps: Gauss-Newton steps per plan (static).
     """
 
     var_q: ArrayLike
@@ -355,6 +355,48 @@ def objective(
     return h * (risk + jnp.sum(params.w_u * u * u))
 
 
+def _residuals(
+    params: Params | GPParams,
+    q0: Float[Array, "7"],
+    dq0: Float[Array, "7"],
+    goal: Goal,
+    v: Float[Array, " n"],
+) -> tuple[Float[Array, " R"], Float[Array, "R n"]]:
+    """G as a sum of squares, G(u) = |r(u)|^2, and the Jacobian J = dr/du (u flattened, n =
+    7K)::
+
+        r = sqrt(h) [ P_mu^1/2 (q_k - q_d);  P_mu'^1/2 dq_k;  (use_ee / var_ee)^1/2
+                      (g_ee(q_k) - ee_d);  lambda^1/2 u_k ]_k
+
+    The imagined (q_k, dq_k) are linear in u (:func:`imagine`), so their Jacobians B_q,
+    B_dq are exact and cheap; the end-effector rows go through the chain rule,
+    dg_ee(q_k)/du = (dg_ee/dq)(q_k) B_q,k, so the GP is differentiated at the K imagined
+    joints along their 7 directions (7 forward-mode passes over K points) instead of
+    along the 7K plan directions.
+    """
+    shape = (v.size // panda.N_JOINTS, panda.N_JOINTS)
+    h = params.horizon / max(shape[0], 1)
+    lin = lambda w: imagine(params, q0, dq0, w.reshape(shape))  # noqa: E731
+    q, dq = lin(v)
+    bq, bdq = jax.jacfwd(lin)(v)  # (K, 7, n) each; exact: the map is linear
+    sq = lambda w: jnp.sqrt(h * jnp.broadcast_to(w, (panda.N_JOINTS,)))  # noqa: E731
+    w_q, w_dq, w_u = sq(1.0 / params.var_mu), sq(1.0 / params.var_dmu), sq(params.w_u)
+    rows = [w_q * (q - goal.q), w_dq * dq, w_u * v.reshape(shape)]
+    jacs = [w_q[:, None] * bq, w_dq[:, None] * bdq]
+    eye = jnp.eye(v.size, dtype=v.dtype).reshape(shape + (v.size,))
+    jacs.append(w_u[:, None] * eye)
+    if isinstance(params, GPParams):
+        predict = lambda qk: gp_lib.predict(params.gp, qk)  # noqa: E731
+        ee = jax.vmap(predict)(q)  # (K, 3)
+        dg = jax.vmap(jax.jacfwd(predict))(q)  # (K, 3, 7)
+        w_ee = jnp.sqrt(h * params.use_ee / jnp.broadcast_to(params.var_ee, (3,)))
+        rows.append(w_ee * (ee - goal.ee))
+        jacs.append(w_ee[:, None] * jnp.einsum("kij,kjn->kin", dg, bq))
+    r = jnp.concatenate([x.reshape(-1) for x in rows])
+    jac = jnp.concatenate([x.reshape(-1, v.size) for x in jacs])
+    return r, jac
+
+
 def plan(
     params: Params | GPParams,
     q0: Float[Array, "7"],
@@ -362,15 +404,17 @@ def plan(
     goal: Goal,
     u_init: Float[Array, "K 7"],
 ) -> tuple[Float[Array, "K 7"], Float[Array, " S"]]:
-    """``n_steps`` damped Newton steps on :func:`objective` from ``u_init``, each kept only
-    where it lowers G::
+    """``n_steps`` damped Gauss-Newton steps on :func:`objective` from ``u_init``, each kept
+    only where it lowers G (r, J of :func:`_residuals`, G = |r|^2)::
 
-        u <- u - (H_G + delta I)^-1 grad G(u),   H_G = d^2 G / du^2 (7K x 7K),  delta = damping
+        u <- u - (2 J^T J + delta I)^-1 2 J^T r,                    delta = damping
 
-    For ``mpaif`` the imagined dynamics are linear and G is quadratic in u, so H_G is
-    constant and one step with delta = 0 is the exact minimiser (the iLQR step of this
-    linear-quadratic problem); delta > 0 shortens it. For ``mpaif-gp`` the GP term makes G
-    non-quadratic and the step a Newton step on its local quadratic model. The factor is
+    For ``mpaif`` the imagined dynamics are linear, r is affine in u and 2 J^T J is G's
+    exact Hessian, so one step with delta = 0 is the exact minimiser (the iLQR step of this
+    linear-quadratic problem); delta > 0 shortens it. For ``mpaif-gp`` the GP rows make r
+    non-linear; Gauss-Newton drops G's second-derivative term r . d^2 r (it keeps the step
+    matrix positive definite, and needs only first derivatives of the GP, which is what
+    makes the plan cheap: :func:`_residuals`). The factor is
     :func:`maic_jax.small_linalg.cholesky` (plain jnp, safe under ``vmap`` on the CPU).
 
     Args:
@@ -386,13 +430,12 @@ def plan(
     """
     shape = u_init.shape
     cost = lambda v: objective(params, q0, dq0, goal, v.reshape(shape))  # noqa: E731
-    grad = jax.grad(cost)
 
     def one(carry, _):
         v, c = carry
-        g = grad(v)
-        hess = jax.jacfwd(grad)(v) + params.damping * jnp.eye(v.size, dtype=v.dtype)
-        cand = v - small_linalg.cho_solve(small_linalg.cholesky(hess), g)
+        r, jac = _residuals(params, q0, dq0, goal, v)
+        hess = 2.0 * jac.T @ jac + params.damping * jnp.eye(v.size, dtype=v.dtype)
+        cand = v - small_linalg.cho_solve(small_linalg.cholesky(hess), 2.0 * jac.T @ r)
         c_new = cost(cand)
         better = jnp.isfinite(c_new) & (c_new < c)
         return (jnp.where(better, cand, v), jnp.where(better, c_new, c)), c

@@ -518,7 +518,7 @@ def report_markdown(
         f"{len(run['cells_run'])} run now, {resumed} resumed from `cells/`; wall time of this "
         f"invocation {run['wall_s'] / 60:.1f} min ({run['date']}); the cells' rollouts took "
         f"{compute_s / 60:.1f} min (build, compile and run summed over {len(jobs)} rollouts, "
-        f"which ran two at a time); configuration hash `{config_hash}`",
+        f"which ran {run.get('workers', 2)} at a time); configuration hash `{config_hash}`",
         *_invocation_lines(run),
         f"- Intervals: {BOOTSTRAP['level']:.0%} percentile bootstrap over the arms "
         f"({BOOTSTRAP['n_boot']} resamples, seed {BOOTSTRAP['seed']}); failed arms are "

@@ -758,6 +758,19 @@ def device_description() -> str:
     return f"{d.device_kind}" + (f" (x{n}; the run uses one)" if n > 1 else "")
 
 
+def default_workers() -> int:
+    """Rollouts at once by default: 2 on the CPU (each compiled program already uses the
+    cores), 8 on an accelerator, where a few hundred arms leave one program's kernels too
+    small to fill the card and the host's cores compile the next programs meanwhile.
+
+    Returns:
+        The number of worker threads.
+    """
+    import jax
+
+    return 2 if jax.default_backend() == "cpu" else 8
+
+
 def reproduce(
     controllers: Sequence[str] | None = None,
     scenarios: Sequence[str] | None = None,
@@ -771,7 +784,7 @@ def reproduce(
     fresh: bool = False,
     cache: bool = True,
     docs: str | Path | None = None,
-    workers: int = 2,
+    workers: int | None = None,
     progress: Callable[[str], None] | None = None,
     command: str | None = None,
 ) -> ReproductionResult:
@@ -793,7 +806,8 @@ def reproduce(
         fresh: discard the cells in ``out`` (of any configuration) and run every cell.
         cache: use JAX's persistent compilation cache (:func:`enable_compilation_cache`).
         docs: also write ``docs/reproduction.md`` with its figures in ``docs/img/``.
-        workers: rollouts built and run at once (threads); the numbers do not depend on it.
+        workers: rollouts built, compiled and run at once (threads; default
+            :func:`default_workers`); the numbers do not depend on it.
         progress: called with a line per finished group.
         command: the command line shown in the report (default: this function's call).
 
@@ -807,6 +821,11 @@ def reproduce(
 
     controllers = list(DEFAULT_CONTROLLERS if controllers is None else controllers)
     scenarios = list(DEFAULT_EXPERIMENTS if scenarios is None else scenarios)
+    workers = default_workers() if workers is None else workers
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(
+            f"the number of workers (--workers) must be a positive integer, got {workers}"
+        )
     out = check_inputs(controllers, scenarios, n_arms, out, duration_s, seed)
     draws_lib.check_ranges(ranges)
     if docs is not None:
@@ -865,6 +884,7 @@ def reproduce(
         "backend": jax.default_backend(),
         "precision": config["precision"],
         "wall_s": time.perf_counter() - t_start,
+        "workers": workers,
         "cells_run": [f"{c}/{e}" for c, e in pending],
         "cells_resumed": resumed,
         "compilation_cache": None if cache_path is None else str(cache_path),
@@ -1028,6 +1048,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             fresh=args.fresh,
             cache=not args.no_cache,
             docs=args.docs,
+            workers=args.workers,
             progress=progress,
             command=canonical_command(args),
         )
@@ -1100,6 +1121,11 @@ def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="seconds to simulate (default: the whole protocol; for tests)",
     )  # fmt: skip
     p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
+    p.add_argument(
+        "--workers", type=_int, default=None,
+        help="rollouts built, compiled and run at once (threads; default 2 on the CPU, 8 on "
+        "a GPU); the numbers do not depend on it",
+    )  # fmt: skip
     p.add_argument(
         "--fresh",
         action="store_true",
