@@ -33,6 +33,11 @@
 #                  closed loop's per-tick latency, inertial and vanilla plants, 256 arms
 #                  (bench/xla_flags.py, one process per flag set; xla_flags-gpu.json)
 #   mpaif          the MPAIF plan latency, single arm and batched (mpaif)
+#   learned_precisions  `python3 sweeps/learn_precisions.py --size gpu --docs docs` into
+#                  runs/lp-gpu, stopped by its --time-limit (exit 75) and resumed by the
+#                  next call (carry runs/lp-gpu); OUT/learned_precisions.tgz holds the folder
+#                  and the page; copy the printed preset values into the three controllers'
+#                  "learned" presets
 #   reproduce      `maic reproduce --arms 256` with the full MVAE (checkpoints/mvae-full) into
 #                  runs/repro-gpu256 and docs/, time-boxed; a rerun resumes by cell (carry
 #                  runs/repro-gpu256); OUT/reproduce.tgz holds the folder and the docs, and
@@ -81,7 +86,7 @@ case $part in
   latency|mvae_train)
     if [ ${#flags[@]} -gt 0 ]; then echo "gpu_suite: $part takes no bench flags" >&2; exit 2; fi ;;
   plant|closed_loop|aic_ratio|memory_limit|arm_chunks|compile|loop_overhead|sweeps|gain_search) ;;
-  inertial_solver|reproduce|xla_flags|mpaif) ;;
+  inertial_solver|reproduce|xla_flags|mpaif|learned_precisions) ;;
   a) echo "gpu_suite: part a is now 'latency'" >&2; exit 2 ;;
   b) echo "gpu_suite: part b is now 'plant' and 'closed_loop'" >&2; exit 2 ;;
   c|search) echo "gpu_suite: part $part is now 'gain_search'" >&2; exit 2 ;;
@@ -162,6 +167,14 @@ sweeps) run "${box:-150}" sweeps "${flags[@]}" ;;
 gain_search) run "${box:-540}" gain_search "${flags[@]}" ;;
 inertial_solver) run "${box:-240}" inertial_solver "${flags[@]}" ;;
 mpaif) run "${box:-150}" mpaif "${flags[@]}" ;;
+learned_precisions)
+  echo "== learned precisions ($(date +%T))"
+  python3 sweeps/learn_precisions.py --size gpu --docs docs --out runs/lp-gpu \
+    --time-limit "${box:-480}" "${flags[@]}"
+  echo "exit $? (75: the time limit; the same call resumes)"
+  tar czf "$out/learned_precisions.tgz" runs/lp-gpu docs/learned_precisions.md \
+    docs/img/learned_precisions_*.png
+  ;;
 xla_flags)
   echo "== xla_flags ($(date +%T))"
   timeout "${box:-540}" python3 -m bench.xla_flags --out "$r" "${flags[@]}"

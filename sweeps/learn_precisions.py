@@ -2,6 +2,7 @@
 
     python sweeps/learn_precisions.py --size cpu --docs docs     # minutes on a 2-core CPU
     python sweeps/learn_precisions.py --size gpu --docs docs --time-limit 480   # one GPU
+    bash bench/gpu_suite.sh OUT learned_precisions    # the same on the device, resumable
 
 For each of AIC, uAIC and MAIC-GP (``--controllers``):
 
@@ -48,8 +49,10 @@ LEARNED: dict[str, tuple[str, ...]] = {
 #: the sizes: a CPU demonstration and the GPU study
 SIZES: dict[str, dict] = {
     "cpu": dict(protocol="short", steps=4, train_arms=2, test_arms=4, lr=0.2, chunk=16, window=500),
+    # all four goals, held 2 s: the GPU study's fit of 16 steps x 5 experiments x 16 arms
+    # fits about two device calls of 10 minutes (resumed by --time-limit)
     "gpu": dict(
-        protocol="quick", steps=24, train_arms=8, test_arms=32, lr=0.1, chunk=64, window=1000
+        protocol="2:1:4", steps=16, train_arms=16, test_arms=64, lr=0.1, chunk=64, window=1000
     ),
 }
 EXIT_TIME_LIMIT = 75

@@ -42,6 +42,9 @@ SIM = LoopOptions(realtime="ignore")
 #: SCHED_FIFO priority of the server where permitted: the CI host runs another test file
 #: on its other core, and the server's physics and state threads must keep 1 kHz.
 SERVER_RT = 80
+#: and of the test's control loop (``run(realtime_priority=...)``): without it, a compile on
+#: the other core delayed our commands past libfranka's communication constraints
+LOOP_RT = 70
 #: Stated accuracy: the AIC artifact from franka-sim's start pose to the paper's home goal
 #: (mean |q - q_goal| 0.36 rad at the start) within this mean error after REACH_S seconds.
 REACH_S = 3.5
@@ -175,7 +178,7 @@ def test_wrong_address_is_one_clear_line(plf, tmp_path):
 
 def test_aic_artifact_reaches_a_goal(server, artifact, tmp_path):
     goal = panda.HOME
-    res = run(server.host, ArtifactSource(artifact), goal, REACH_S, SIM)
+    res = run(server.host, ArtifactSource(artifact), goal, REACH_S, SIM, realtime_priority=LOOP_RT)
     assert res.status == "completed", res.message
     e = np.abs(res.log["q"][: res.n_ticks_planned] - goal).mean(axis=1)
     assert e[0] > 0.1  # it did have somewhere to go
@@ -191,14 +194,14 @@ def test_aic_artifact_reaches_a_goal(server, artifact, tmp_path):
 
 
 def test_aic_artifact_holds_its_start_pose(server, artifact):
-    res = run(server.host, ArtifactSource(artifact), None, 1.5, SIM)
+    res = run(server.host, ArtifactSource(artifact), None, 1.5, SIM, realtime_priority=LOOP_RT)
     assert res.status == "completed", res.message
     drift = np.abs(res.log["q"] - res.log["q"][0]).max()
     assert drift < HOLD_TOL, f"drifted {drift:.4f} rad"
 
 
 def test_torque_step_is_refused_by_our_rate_limiter(server):
-    res = run(server.host, Scripted(_step), None, 0.3, SIM)
+    res = run(server.host, Scripted(_step), None, 0.3, SIM, realtime_priority=LOOP_RT)
     assert res.status == "completed", res.message  # no reflex
     raw, tau = res.log["tau_raw"], res.log["tau"]
     assert np.abs(np.diff(raw[:300, 0])).max() == pytest.approx(4.0)  # the step asked for
@@ -238,7 +241,7 @@ def test_non_finite_torque_is_held_and_the_joint_guard_ends_cleanly(server):
     hi[6] = q0[6] + 0.08  # guarded range ends 0.03 rad above the start
     opts = LoopOptions(realtime="ignore", q_max=tuple(hi))
     push = Scripted(lambda k: np.array([0, 0, 0, 0, 0, 0, 0.5]), nan_at=20)
-    res = run(server.host, push, None, 3.0, opts)
+    res = run(server.host, push, None, 3.0, opts, realtime_priority=LOOP_RT)
     assert res.status == "joint_guard", res.message
     assert res.n_nonfinite_torques == 1
     assert "joint guard: joint 7" in res.message and _one_line(res.message)
