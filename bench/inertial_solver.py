@@ -32,14 +32,11 @@ D = np.array([50.0, 50, 50, 20, 20, 20, 10])
 MUJOCO_DEFAULT = (100, 50)
 
 
-def _rollout(batch: int, n_steps: int, iterations: int, ls_iterations: int):
-    sc = scen.get("inertial")
-    mj = scen.build_mj_model(sc)
-    mj.opt.iterations, mj.opt.ls_iterations = iterations, ls_iterations
-    plant = P.make_plant(mj)
-    drawn = draws.draw_arms(sc, plant, batch, 0)
+def pd_rollout(plant: P.Plant, model_axes, n_steps: int):
+    """A jitted ``(model, dist, keys) -> qpos`` (arms, n_steps, nq): the plant from home under
+    the PD law K, D toward goal 1, one arm per key (``model_axes``: the model's ``in_axes``,
+    None for one model shared by every arm)."""
     dtype = plant.model.opt.timestep.dtype
-    axes = draws.model_in_axes(plant.model)
     goal = jnp.asarray(panda.GOALS[0], dtype)
     q0 = jnp.asarray(panda.HOME, dtype)
     kk, dd = jnp.asarray(K, dtype), jnp.asarray(D, dtype)
@@ -54,7 +51,16 @@ def _rollout(batch: int, n_steps: int, iterations: int, ls_iterations: int):
 
         return jax.lax.scan(body, st, None, length=n_steps)[1]
 
-    f = jax.jit(jax.vmap(one, in_axes=(axes, 0, 0)))
+    return jax.jit(jax.vmap(one, in_axes=(model_axes, 0, 0)))
+
+
+def _rollout(batch: int, n_steps: int, iterations: int, ls_iterations: int):
+    sc = scen.get("inertial")
+    mj = scen.build_mj_model(sc)
+    mj.opt.iterations, mj.opt.ls_iterations = iterations, ls_iterations
+    plant = P.make_plant(mj)
+    drawn = draws.draw_arms(sc, plant, batch, 0)
+    f = pd_rollout(plant, draws.model_in_axes(plant.model), n_steps)
     args = (drawn.model, drawn.dist, drawn.keys)
     calls = call_times(lambda: f(*args))
     return batch * n_steps / float(calls.seconds[0]), np.asarray(calls.carry)

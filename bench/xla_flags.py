@@ -41,40 +41,21 @@ def _child(plant_name: str, batch: int, steps: int, npy: str) -> dict:
     from maic_jax import precision
 
     precision.configure()
-    import jax
-    import jax.numpy as jnp
 
     from bench.common import call_times
-    from bench.inertial_solver import D, K
-    from maic_jax import panda
-    from maic_jax import plant as P
+    from bench.inertial_solver import pd_rollout
     from maic_jax import scenarios as scen
     from maic_jax.reproduce import draws
 
     sc = scen.get(plant_name)
     plant = scen.build_plant(sc)
     drawn = draws.draw_arms(sc, plant, batch, 0)
-    dtype = plant.model.opt.timestep.dtype
     axes = draws.model_in_axes(plant.model) if drawn.model is not None else None
     model = drawn.model if drawn.model is not None else plant.model
-    goal = jnp.asarray(panda.GOALS[0], dtype)
-    q0 = jnp.asarray(panda.HOME, dtype)
-    kk, dd = jnp.asarray(K, dtype), jnp.asarray(D, dtype)
-
-    def one(model, dist, key):
-        st = P.init(plant, model, q0, key)
-
-        def body(s, _):
-            q, dq = P.true_state(s)
-            s = P.step(plant, model, dist, s, kk * (goal - q) - dd * dq)
-            return s, s.data.qpos[:7]
-
-        return jax.lax.scan(body, st, None, length=steps)[1]
-
-    f = jax.jit(jax.vmap(one, in_axes=(axes, 0, 0)))
+    f = pd_rollout(plant, axes, steps)
     t0 = time.perf_counter()
     calls = call_times(lambda: f(model, drawn.dist, drawn.keys))
-    np.save(npy, np.asarray(calls.carry))
+    np.save(npy, np.asarray(calls.carry)[..., :7])
     best = float(np.min(calls.seconds))
     return {
         "first_call_s": calls.first_s,
