@@ -51,13 +51,17 @@ class Bottle(NamedTuple):
 
 
 #: MuJoCo's constraint solve of the bottle's plant: at most this many Newton iterations and
-#: line-search steps. Its only rows are the water's six travel limits, which Newton settles
-#: within four iterations; MuJoCo's defaults (100 and 50, tolerance 1e-8) cannot stop early in
-#: float32, where the improvement never falls below 1e-8, so every tick ran far more
-#: iterations for the same state. ``bench/inertial_solver.py`` measures both settings and their
-#: trajectories' difference; ``tests/test_plant.py`` checks that the difference is nil.
-BOTTLE_SOLVER_ITERATIONS = 4
-BOTTLE_SOLVER_LS_ITERATIONS = 8
+#: line-search steps. Its only rows are the water's six travel limits, which C MuJoCo's
+#: Newton settles within three iterations, also at the corners of the reproduction's draw
+#: ranges (lightest and heaviest water, softest and stiffest slosh), where three iterations
+#: of four line-search steps give MuJoCo's default trajectory to 1e-16 (``tests/test_plant.py``
+#: checks it). MuJoCo's defaults (100 and 50, tolerance 1e-8) cannot stop early in float32,
+#: where the improvement never falls below 1e-8, and a batched ``while_loop`` runs until
+#: its last arm stops, so every tick ran far more iterations for the same state; the
+#: line search is a fixed-length scan, so each step it allows costs every tick.
+#: ``bench/inertial_solver.py`` measures both settings and their trajectories' difference.
+BOTTLE_SOLVER_ITERATIONS = 3
+BOTTLE_SOLVER_LS_ITERATIONS = 4
 
 
 class Band(NamedTuple):

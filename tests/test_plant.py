@@ -259,30 +259,43 @@ def test_noise_statistics_match_the_setting():
     assert abs(np.corrcoef(noise[:-1, 0], noise[1:, 0])[0, 1]) < 0.05
 
 
-def test_bottle_solver_cap_leaves_the_trajectory_unchanged():
+@pytest.mark.parametrize(
+    "bottle",
+    [
+        S.Bottle(),
+        # corners of the reproduction's draw ranges (maic_jax/reproduce/draws.py)
+        S.Bottle(bottle_mass=0.2, water_mass=0.35, stiffness=10.0, damping=0.2),
+        S.Bottle(bottle_mass=0.1, water_mass=0.15, stiffness=40.0, damping=0.8),
+        S.Bottle(bottle_mass=0.2, water_mass=0.35, stiffness=40.0, damping=0.2),
+    ],
+)
+def test_bottle_solver_cap_leaves_the_trajectory_unchanged(bottle):
     """The capped constraint solve gives MuJoCo's default trajectory while the water presses
-    on its travel limits; one iteration does not, so the check can fail."""
+    on its travel limits, through two goal switches; one iteration does not, so the check
+    can fail."""
     kp = np.array([600.0, 600, 600, 600, 250, 150, 50])
     kd = np.array([50.0, 50, 50, 20, 20, 20, 10])
+    sc = S.get("inertial")._replace(bottle=bottle)
 
     def rollout(iterations=None, ls_iterations=None):
-        m = S.build_mj_model(S.get("inertial"))
+        m = S.build_mj_model(sc)
         if iterations is not None:
             m.opt.iterations, m.opt.ls_iterations = iterations, ls_iterations
         d = mujoco.MjData(m)
         d.qpos[:7] = panda.HOME
-        qs, rows = [], 0
-        for _ in range(400):
-            d.ctrl[:] = kp * (panda.GOALS[0] - d.qpos[:7]) - kd * d.qvel[:7]
+        qs, rows, niter = [], 0, 0
+        for k in range(1500):
+            d.ctrl[:] = kp * (panda.GOALS[k // 500] - d.qpos[:7]) - kd * d.qvel[:7]
             mujoco.mj_step(m, d)
             qs.append(d.qpos.copy())
-            rows = max(rows, d.nefc)
-        return np.array(qs), rows
+            rows, niter = max(rows, d.nefc), max(niter, int(d.solver_niter[0]))
+        return np.array(qs), rows, niter
 
-    capped, rows = rollout()
+    capped, rows, _ = rollout()
     assert rows >= 1  # the travel limits are active rows
-    assert np.abs(capped[:, 7:]).max() > S.Bottle().travel
-    default, _ = rollout(100, 50)
-    once, _ = rollout(1, 1)
-    assert np.abs(capped - default).max() < 1e-9
+    assert np.abs(capped[:, 7:]).max() > bottle.travel
+    default, _, niter = rollout(100, 50)
+    assert niter <= S.BOTTLE_SOLVER_ITERATIONS  # MuJoCo's own solve stops within the cap
+    once, _, _ = rollout(1, 1)
+    assert np.abs(capped - default).max() < 1e-12
     assert np.abs(once - default).max() > 1e-3

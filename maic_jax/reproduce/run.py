@@ -156,6 +156,10 @@ def run_config(
     extra = {}
     if jax.default_backend() != "cpu":  # XLA's CPU products are full precision whatever it says
         extra["matmul_precision"] = str(jax.config.jax_default_matmul_precision)
+        # in float64 on the CPU the bottle's solve stops early, within the cap (the same
+        # trajectory under any cap it fits); in float32 on a GPU it ran to the cap, which
+        # then sets the cells' rounding
+        extra["bottle_solver"] = [scen.BOTTLE_SOLVER_ITERATIONS, scen.BOTTLE_SOLVER_LS_ITERATIONS]
     return {
         **extra,
         "format": FORMAT,
