@@ -1,6 +1,6 @@
 """Precisions learned on Monte Carlo draws of all five experiments, judged on held-out seeds.
 
-    python sweeps/learn_precisions.py --size cpu --docs docs     # minutes on a 2-core CPU
+    python sweeps/learn_precisions.py --size cpu --docs docs     # ~26 min on a 2-core CPU
     python sweeps/learn_precisions.py --size gpu --docs docs --time-limit 480   # one GPU
     bash bench/gpu_suite.sh OUT learned_precisions    # the same on the device, resumable
 
