@@ -695,9 +695,17 @@ def _run_cells(
         )
         return cells, time.perf_counter() - t0
 
-    def cost(i):  # image controllers first, then bigger groups: no core idles at the end
+    import jax
+
+    on_cpu = jax.default_backend() == "cpu"
+
+    def cost(i):
+        """Longest first, so that no worker idles at the end: image controllers, then on the
+        CPU the bigger groups (time goes with arms), on an accelerator the bottle's groups
+        (time goes with the tick's latency, longest for its constraint solve)."""
         ctrl, _, group = jobs[i]
-        return ("image" not in ctrl.senses, -len(group), i)
+        bottle = any(sc.bottle is not None for sc in group)
+        return ("image" not in ctrl.senses, on_cpu or not bottle, -len(group), i)
 
     pool = ThreadPoolExecutor(max_workers=max(1, workers))
     try:
