@@ -49,8 +49,9 @@ LEARNED: dict[str, tuple[str, ...]] = {
 #: the sizes: a CPU demonstration and the GPU study
 SIZES: dict[str, dict] = {
     "cpu": dict(protocol="short", steps=4, train_arms=2, test_arms=4, lr=0.2, chunk=16, window=500),
-    # all four goals, held 2 s: the GPU study's fit of 16 steps x 5 experiments x 16 arms
-    # fits about two device calls of 10 minutes (resumed by --time-limit)
+    # all four goals, held 2 s: 16 steps x 5 experiments x 16 arms, sized (by estimate, from
+    # the per-tick latency of the GPU closed loop) for two device calls of 10 minutes,
+    # resumed by --time-limit
     "gpu": dict(
         protocol="2:1:4", steps=16, train_arms=16, test_arms=64, lr=0.1, chunk=64, window=1000
     ),
