@@ -209,6 +209,26 @@ def _rows_mpaif(res):
         }
 
 
+def _rows_xla_flags(res):
+    base = {
+        r["plant"]: r["us_per_tick"]
+        for r in res.get("rows", [])
+        if r.get("flags") == "default" and "us_per_tick" in r
+    }
+    for r in res.get("rows", []):
+        us = r.get("us_per_tick")
+        yield {
+            "plant": r.get("plant"),
+            "flags": r.get("flags"),
+            "us a tick": us,
+            "x default (speed)": base[r["plant"]] / us if us and r.get("plant") in base else None,
+            "arm-steps/s": r.get("arm_steps_per_s"),
+            "first call s": r.get("first_call_s"),
+            "max abs dq vs default": r.get("max_abs_dq_rad"),
+            "error": _short_error(r["error"]) if r.get("error") else None,
+        }
+
+
 def _rows_sweeps(res):
     for r in res.get("rows", []):
         yield {
@@ -337,6 +357,7 @@ ROWS: dict[str, Callable] = {
     "sweeps": _rows_sweeps,
     "table": _rows_table,
     "vae": _rows_vae,
+    "xla_flags": _rows_xla_flags,
 }
 
 _META = {
@@ -367,6 +388,8 @@ def _baseline(module: str, res: dict) -> str | None:
         return f"C MuJoCo + a numpy PD law, one arm in a Python loop: {_num(v)} steps/s"
     if module == "arm_chunk":
         return "one vmap over every arm"
+    if module == "xla_flags":
+        return f"XLA's default flags (the rows `default`), {res.get('batch')} arms"
     if module == "inertial_solver":
         it, ls = res.get("solver_default", ("?", "?"))
         return f"the same rollout, MuJoCo's default solver ({it} iterations, {ls} line-search)"

@@ -8,7 +8,7 @@ CUDA-graph command buffers that take the loops (``WHILE``, ``CONDITIONAL``) can 
 Baseline, same run: XLA's default flags. Every row also records the largest joint difference
 from the baseline's trajectory (``max_abs_dq_rad``), so a flag that changes the numbers shows.
 
-    python -m bench.xla_flags --out DIR [--batch 256] [--steps 4000]
+    python -m bench.xla_flags --out DIR [--batch 256] [--steps 4000]   (xla_flags-gpu.json)
 """
 
 from __future__ import annotations
@@ -107,18 +107,26 @@ def main(argv=None) -> int:
                 row["error"] = f"timed out after {a.timeout} s"
             print(json.dumps(row), flush=True)
             rows.append(row)
+    from maic_jax import precision
+
+    precision.configure()  # as in the children, so the file states their precision
     import jax
 
+    platform = jax.default_backend()
     doc = {
         "rows": rows,
         "batch": a.batch,
         "n_steps": a.steps,
+        "platform": platform,
         "device_kind": jax.devices()[0].device_kind,
+        "cpu_count": os.cpu_count(),
         "jax_version": jax.__version__,
+        "x64": bool(jax.config.jax_enable_x64),
         "date": time.strftime("%Y-%m-%d"),
         "command": "python -m bench.xla_flags " + " ".join(argv or sys.argv[1:]),
     }
-    with open(os.path.join(a.out, "xla_flags-gpu.json"), "w") as f:
+    name = f"xla_flags-{'cpu' if platform == 'cpu' else 'gpu'}.json"
+    with open(os.path.join(a.out, name), "w") as f:
         json.dump(doc, f, indent=1)
     return 0
 
