@@ -13,6 +13,23 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def save_figure(fig, path: str | Path) -> Path:
+    """Lay ``fig`` out tightly, write it to ``path`` (the format from the suffix), close it.
+
+    Args:
+        fig: a matplotlib Figure.
+        path: the file.
+
+    Returns:
+        ``path`` as a Path.
+    """
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def mean_abs_goal_error(logs: Mapping, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(t (T,), mean over arms and joints of |q - q_goal| (T,)) from batched logs."""
     q = np.asarray(logs["q"])  # (arms, T, 7)
@@ -40,11 +57,7 @@ def goal_error_figure(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=3)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def image_strip_figure(
@@ -63,8 +76,4 @@ def image_strip_figure(
                 ax.set_ylabel(name, fontsize=8)
         axes[0, j].set_title(f"{t[j]:.1f} s", fontsize=8)
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

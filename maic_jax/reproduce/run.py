@@ -217,6 +217,12 @@ def params_fingerprint(params: object) -> str:
     return h.hexdigest()[:16]
 
 
+def _check_positive_int(value: object, name: str) -> None:
+    """Raise the one-line error of a count option ``--name`` that is not an integer >= 1."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"the number of {name} (--{name}) must be a positive integer, got {value}")
+
+
 def check_inputs(
     controllers: Sequence[str],
     experiments: Sequence[str],
@@ -244,8 +250,7 @@ def check_inputs(
     from maic_jax import controllers as registry
     from maic_jax import scenarios as scen
 
-    if isinstance(n_arms, bool) or not isinstance(n_arms, (int, np.integer)) or n_arms < 1:
-        raise ValueError(f"the number of arms (--arms) must be a positive integer, got {n_arms}")
+    _check_positive_int(n_arms, "arms")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
         raise ValueError(f"the seed (--seed) must be an integer in [0, 2^32), got {seed}")
     if not controllers:
@@ -834,10 +839,7 @@ def reproduce(
     controllers = list(DEFAULT_CONTROLLERS if controllers is None else controllers)
     scenarios = list(DEFAULT_EXPERIMENTS if scenarios is None else scenarios)
     workers = default_workers() if workers is None else workers
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise ValueError(
-            f"the number of workers (--workers) must be a positive integer, got {workers}"
-        )
+    _check_positive_int(workers, "workers")
     out = check_inputs(controllers, scenarios, n_arms, out, duration_s, seed)
     draws_lib.check_ranges(ranges)
     if docs is not None:

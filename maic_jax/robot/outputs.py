@@ -200,11 +200,9 @@ def loop_figure(results: dict[str, RunResult], path: str | Path, title: str = ""
     ax[0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    from maic_jax.plots import save_figure
+
+    return save_figure(fig, path)
 
 
 def write_outputs(

@@ -173,11 +173,9 @@ def figure(cmp: dict[str, Any], path: str | Path, title: str = "") -> Path:
     b.grid(alpha=0.3)
     if title:
         a.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    from maic_jax.plots import save_figure
+
+    return save_figure(fig, path)
 
 
 def figure_many(cmps: dict[str, dict[str, Any]], path: str | Path, title: str = "") -> Path:
@@ -217,8 +215,6 @@ def figure_many(cmps: dict[str, dict[str, Any]], path: str | Path, title: str = 
     b.legend(fontsize=7)
     if title:
         a.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    from maic_jax.plots import save_figure
+
+    return save_figure(fig, path)

@@ -39,7 +39,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
@@ -53,6 +52,7 @@ from jaxtyping import Array, Float
 from tqdm.auto import tqdm
 
 from maic_jax import panda
+from maic_jax.files import write_bytes_atomic
 
 
 class Config(NamedTuple):
@@ -606,15 +606,6 @@ class CheckpointError(ValueError):
     """A checkpoint that does not fit what is asked of it."""
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _stats_dict(stats: Stats) -> dict:
     return {k: np.asarray(v, np.float32) for k, v in stats._asdict().items()}
 
@@ -648,8 +639,8 @@ def save_model(path: str | Path, model: Model, extra_meta: dict | None = None) -
         "n_params": param_count(model.params),
         **(extra_meta or {}),
     }
-    _atomic_write(path / MODEL_FILE, blob)
-    _atomic_write(path / META_FILE, json.dumps(meta, indent=1).encode())
+    write_bytes_atomic(path / MODEL_FILE, blob)
+    write_bytes_atomic(path / META_FILE, json.dumps(meta, indent=1).encode())
     return meta
 
 
@@ -958,7 +949,7 @@ def fit(
             "key": np.asarray(k_train, np.uint32),
         }
         blob = serialization.msgpack_serialize(serialization.to_state_dict(state))
-        _atomic_write(ckpt_dir / TRAIN_FILE, blob)
+        write_bytes_atomic(ckpt_dir / TRAIN_FILE, blob)
         save_model(
             ckpt_dir,
             model,

@@ -38,7 +38,6 @@ under every seed in the inertial and constraint experiments.
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -53,6 +52,7 @@ from maic_jax import metrics, rollout
 from maic_jax import plant as plant_lib
 from maic_jax import scenarios as scen
 from maic_jax import search_space as ss
+from maic_jax.files import write_bytes_atomic
 from maic_jax.reproduce import draws as draws_lib
 from maic_jax.reproduce import statistics
 from maic_jax.sweep.batch import params_axes
@@ -527,14 +527,8 @@ def save_checkpoint(path: Path, state: BackoffState, trace: Sequence[FitStep], m
         "trace": json.dumps([r._asdict() for r in trace]),
         "meta": json.dumps(meta, sort_keys=True),
     }
-    data = serialization.msgpack_serialize(doc)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, serialization.msgpack_serialize(doc))
 
 
 def load_checkpoint(
