@@ -85,6 +85,7 @@ nav:
           - Paper: api/reproduce/paper.md
           - Statistics: api/reproduce/statistics.md
           - Verdicts: api/reproduce/verdicts.md
+      - Cache: api/cache.md
   - Changelog: changelog.md
 
 markdown_extensions:

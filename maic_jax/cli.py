@@ -79,14 +79,9 @@ def _setup_jax() -> None:
     from maic_jax import precision
 
     precision.configure()
-    import jax
+    from maic_jax import cache
 
-    cache = Path(os.environ.get("MAIC_JAX_CACHE", Path.home() / ".cache" / "maic_jax")) / "xla"
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", str(cache))
-    except OSError:
-        pass  # a cache is an optimisation only
+    cache.enable_compilation_cache()
 
 
 def _controllers(names: list[str]) -> list[str]:

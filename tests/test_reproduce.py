@@ -261,22 +261,6 @@ def test_draws_arm0_nominal_prefix_stable_and_in_range(plants):
         draws.check_ranges(draws.DrawRanges(band_stiffness=(2.0, 1.0)))
 
 
-def test_cache_on_and_off(monkeypatch, tmp_path):
-    before = jax.config.jax_compilation_cache_dir, jax.config.jax_enable_compilation_cache
-    try:
-        monkeypatch.setenv("MAIC_JAX_CACHE", str(tmp_path / "c"))
-        assert run.enable_compilation_cache() == tmp_path / "c"
-        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
-        assert jax.config.jax_persistent_cache_min_compile_time_secs <= 1.0
-        assert run.enable_compilation_cache(False) is None
-        assert not jax.config.jax_enable_compilation_cache
-        monkeypatch.setenv("MAIC_JAX_NO_CACHE", "1")
-        assert run.enable_compilation_cache() is None
-    finally:
-        jax.config.update("jax_compilation_cache_dir", before[0])
-        jax.config.update("jax_enable_compilation_cache", before[1])
-
-
 def _fake_cells(n=4, seed=0):
     rng = np.random.default_rng(seed)
     t = np.linspace(0.0, 80.0, 50)

@@ -576,11 +576,11 @@ def report_markdown(
         "hash) and runs the rest, so an interrupted run resumes; another configuration in the "
         "same folder is refused unless `--fresh`. `--docs docs` also writes this page as "
         "`docs/reproduction.md` with its figures in `docs/img/`. Compiled rollouts are kept in "
-        "JAX's persistent compilation cache (`$MAIC_JAX_CACHE`, default `~/.cache/maic-jax/jax`; "
-        "off with `--no-cache` or `MAIC_JAX_NO_CACHE=1`). The paper-scale run is "
-        "`maic reproduce --arms 256 --out runs/repro-gpu --docs docs` on a GPU (float32 there by "
-        "the precision policy); it can be split into several invocations with `--controllers` "
-        "and `--scenarios` on the same `--out`.",
+        "JAX's persistent compilation cache (`$MAIC_JAX_CACHE/xla`, default "
+        "`~/.cache/maic_jax/xla`; off with `--no-cache` or `MAIC_JAX_NO_CACHE=1`). The "
+        "paper-scale run is `maic reproduce --arms 256 --out runs/repro-gpu --docs docs` on a "
+        "GPU (float32 there by the precision policy); it can be split into several invocations "
+        "with `--controllers` and `--scenarios` on the same `--out`.",
         "",
     ]
     return "\n".join(md)

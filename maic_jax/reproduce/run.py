@@ -45,6 +45,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from maic_jax.cache import enable_compilation_cache
 from maic_jax.reproduce import draws as draws_lib
 from maic_jax.reproduce.draws import DrawRanges
 
@@ -284,52 +285,6 @@ def _check_writable(path: Path, name: Path | None = None) -> None:
     except OSError as e:
         where = path if name is None else name
         raise ValueError(f"output folder {where} is not writable: {e.strerror or e}") from None
-
-
-# -- the persistent compilation cache ---------------------------------------------------------
-
-
-def cache_dir() -> Path:
-    """The persistent compilation cache folder.
-
-    Returns:
-        ``$MAIC_JAX_CACHE``, else ``~/.cache/maic-jax/jax`` (it may not exist yet).
-    """
-    env = os.environ.get("MAIC_JAX_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "maic-jax" / "jax"
-
-
-def enable_compilation_cache(enabled: bool = True, min_compile_s: float = 0.5) -> Path | None:
-    """Turn JAX's persistent compilation cache on (in :func:`cache_dir`) or off.
-
-    Off when ``enabled`` is false or ``MAIC_JAX_NO_CACHE`` is set (not ``0``). A second run of
-    the same rollouts then loads their executables instead of compiling them; compiles
-    shorter than ``min_compile_s`` are not stored.
-
-    Args:
-        enabled: whether to use the cache.
-        min_compile_s: the shortest compile that is cached (s).
-
-    Returns:
-        The cache folder, or None when off (or the folder cannot be made).
-    """
-    import jax
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    if os.environ.get("MAIC_JAX_NO_CACHE", "0") not in ("", "0"):
-        enabled = False
-    path = cache_dir() if enabled else None
-    if path is not None:
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-        except OSError:
-            path = None  # a cache is an optimisation only
-    jax.config.update("jax_enable_compilation_cache", path is not None)
-    if path is not None:
-        jax.config.update("jax_compilation_cache_dir", str(path))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_s))
-    cc.reset_cache()  # settings changed after an earlier compile take effect
-    return path
 
 
 # -- cell files ------------------------------------------------------------------------------

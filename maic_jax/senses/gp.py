@@ -511,12 +511,14 @@ DEFAULT_SPEC = DefaultSpec()
 
 
 def cache_dir() -> Path:
-    """``$MAIC_JAX_CACHE`` or ``~/.cache/maic_jax``.
+    """The folder of the default GP's cached fit, :func:`maic_jax.cache.root`.
 
     Returns:
-        The cache directory (it may not exist).
+        ``$MAIC_JAX_CACHE``, else ``~/.cache/maic_jax`` (it may not exist).
     """
-    return Path(os.environ.get("MAIC_JAX_CACHE", "~/.cache/maic_jax")).expanduser()
+    from maic_jax import cache
+
+    return cache.root()
 
 
 def default_cache_path(spec: DefaultSpec | None = None) -> Path:
