@@ -73,10 +73,12 @@ def run_script(prog: str, main: Callable[[], int]) -> None:
 
 
 def write_json(path: Path, doc: Any) -> None:
-    """``doc`` as the library's JSON (NaN as null), one document a file."""
+    """``doc`` as the library's JSON (NaN as null), one document a file, written atomically
+    (a killed script leaves the old file or the new one)."""
     from maic_jax import metrics
+    from maic_jax.files import write_text_atomic
 
-    path.write_text(metrics.to_json(doc) + "\n")
+    write_text_atomic(path, metrics.to_json(doc) + "\n")
 
 
 def pyplot() -> Any:

@@ -155,12 +155,8 @@ def _stage(path: Path, digest: str, fresh: bool) -> dict | None:
 
 
 def _write(path: Path, doc: dict) -> None:
-    import os
-
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    _script.write_json(tmp, doc)
-    os.replace(tmp, path)
+    _script.write_json(path, doc)
 
 
 def _command(argv) -> str:

@@ -829,7 +829,7 @@ def write_all(
     Returns:
         The files written.
     """
-    from maic_jax.reproduce.run import write_atomic
+    from maic_jax.files import write_text_atomic
 
     out = Path(out)
     experiments = list(dict.fromkeys(e for per in cells.values() for e in per))
@@ -846,10 +846,10 @@ def write_all(
         files.append(path)
     common = dict(config=config, config_hash=config_hash, cells=cells, analysis=analysis, run=run)
     md = report_markdown(**common, figures={k: figure_name(k) for k in keys})
-    files.append(write_atomic(out / "reproduction.md", md))
+    files.append(write_text_atomic(out / "reproduction.md", md))
     doc = report_json(**common)
-    files.append(write_atomic(out / "reproduction.json", json.dumps(doc, indent=1)))
-    files.append(write_atomic(out / "arms.csv", arms_csv(cells)))
+    files.append(write_text_atomic(out / "reproduction.json", json.dumps(doc, indent=1)))
+    files.append(write_text_atomic(out / "arms.csv", arms_csv(cells)))
     if docs is not None:
         docs = Path(docs)
         (docs / "img").mkdir(parents=True, exist_ok=True)
@@ -857,5 +857,5 @@ def write_all(
             shutil.copyfile(out / figure_name(key), docs / "img" / figure_name(key))
             files.append(docs / "img" / figure_name(key))
         md = report_markdown(**common, figures={k: f"img/{figure_name(k)}" for k in keys})
-        files.append(write_atomic(docs / "reproduction.md", md))
+        files.append(write_text_atomic(docs / "reproduction.md", md))
     return files

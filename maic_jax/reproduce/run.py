@@ -46,6 +46,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from maic_jax.cache import enable_compilation_cache
+from maic_jax.files import write_text_atomic
 from maic_jax.reproduce import draws as draws_lib
 from maic_jax.reproduce.draws import DrawRanges
 
@@ -69,8 +70,6 @@ DEFAULT_OUT = "runs/reproduce"
 MAX_CURVE_POINTS = 2000
 #: log period of the rollouts, ticks (100 Hz at 1 kHz)
 LOG_EVERY = 10
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
 
 
 class Cell(NamedTuple):
@@ -367,30 +366,6 @@ def cell_from_json(doc: Mapping) -> Cell:
     )
 
 
-def write_atomic(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and
-    ``os.replace`` (a reader never sees a partial file).
-
-    Args:
-        path: the destination.
-        text: the contents.
-
-    Returns:
-        ``path``.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's 0600 -> what open() would have made
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def _prepare_out(out: Path, config: dict, hash_: str, fresh: bool) -> None:
     """Check ``out`` against this configuration; with ``fresh`` drop every cell there."""
     cfg_file = out / "config.json"
@@ -420,7 +395,9 @@ def _prepare_out(out: Path, config: dict, hash_: str, fresh: bool) -> None:
         for f in cells:
             f.unlink()
         (out / "invocations.jsonl").unlink(missing_ok=True)
-    write_atomic(cfg_file, json.dumps({"hash": hash_, "config": config}, indent=1, default=list))
+    write_text_atomic(
+        cfg_file, json.dumps({"hash": hash_, "config": config}, indent=1, default=list)
+    )
 
 
 def _log_invocation(out: Path, run: Mapping) -> list[dict]:
@@ -823,7 +800,7 @@ def reproduce(
     def on_cells(cells: dict[str, Cell], seconds: float) -> None:
         for e, cell in cells.items():
             doc = cell_to_json(cell, hash_, fingerprints[cell.controller])
-            write_atomic(cell_path(out, cell.controller, e), json.dumps(doc))
+            write_text_atomic(cell_path(out, cell.controller, e), json.dumps(doc))
             done[(cell.controller, e)] = cell
         if progress:
             name = next(iter(cells.values())).controller

@@ -48,6 +48,7 @@ for another model file or joint count is refused.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import sys
@@ -63,6 +64,7 @@ from jax.scipy.linalg import cho_solve, solve_triangular
 from jaxtyping import Array, Float
 
 from maic_jax import panda
+from maic_jax.files import write_bytes_atomic
 
 FORMAT = "maic_jax.gp"
 FORMAT_VERSION = 1
@@ -409,10 +411,9 @@ def save(gp: GP, path: str | Path, extra: dict | None = None) -> Path:
         **(extra or {}),
     }
     arrays = {k: np.asarray(v, dtype=np.float64) for k, v in gp._asdict().items()}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays, header=np.asarray(json.dumps(header)))
-    os.replace(tmp, path)
-    return path
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, header=np.asarray(json.dumps(header)))
+    return write_bytes_atomic(path, buf.getvalue())
 
 
 def read_header(path: str | Path) -> dict:
