@@ -170,10 +170,7 @@ def loop_figure(results: dict[str, RunResult], path: str | Path, title: str = ""
     Returns:
         The path written.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from maic_jax.plots import plt, save_figure  # the file-only Agg backend
 
     fig, ax = plt.subplots(1, 3, figsize=(11, 3.0), dpi=120)
     for label, r in results.items():
@@ -200,8 +197,6 @@ def loop_figure(results: dict[str, RunResult], path: str | Path, title: str = ""
     ax[0].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
-    from maic_jax.plots import save_figure
-
     return save_figure(fig, path)
 
 

@@ -153,10 +153,7 @@ def figure(cmp: dict[str, Any], path: str | Path, title: str = "") -> Path:
     Returns:
         The path written.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from maic_jax.plots import plt, save_figure  # the file-only Agg backend
 
     t = cmp["t"]
     fig, (a, b) = plt.subplots(2, 1, figsize=(7, 4.6), dpi=120, sharex=True,
@@ -173,8 +170,6 @@ def figure(cmp: dict[str, Any], path: str | Path, title: str = "") -> Path:
     b.grid(alpha=0.3)
     if title:
         a.set_title(title, fontsize=9)
-    from maic_jax.plots import save_figure
-
     return save_figure(fig, path)
 
 
@@ -190,10 +185,7 @@ def figure_many(cmps: dict[str, dict[str, Any]], path: str | Path, title: str = 
     Returns:
         The path written.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from maic_jax.plots import plt, save_figure  # the file-only Agg backend
 
     fig, (a, b) = plt.subplots(2, 1, figsize=(7, 4.8), dpi=120, sharex=True,
                                gridspec_kw={"height_ratios": [2, 1]})  # fmt: skip
@@ -215,6 +207,4 @@ def figure_many(cmps: dict[str, dict[str, Any]], path: str | Path, title: str = 
     b.legend(fontsize=7)
     if title:
         a.set_title(title, fontsize=9)
-    from maic_jax.plots import save_figure
-
     return save_figure(fig, path)
