@@ -211,7 +211,9 @@ def test_torque_step_is_refused_by_our_rate_limiter(server):
 
 def test_torque_step_without_our_limiter_is_caught_with_the_log_kept(server, tmp_path):
     opts = LoopOptions(realtime="ignore", rate_limit=None, recover=True)
-    res = run(server.host, Scripted(_step), None, 0.3, opts)
+    # at loop priority, as above: otherwise a busy other core makes the server's first
+    # complaint a lost command cycle instead of the torque step this test is about
+    res = run(server.host, Scripted(_step), None, 0.3, opts, realtime_priority=LOOP_RT)
     assert res.status == "control_exception"
     assert "controller_torque_discontinuity" in res.robot_errors
     assert _one_line(res.message) and "controller_torque_discontinuity" in res.message
