@@ -8,7 +8,8 @@ done, and each rollout's build, compile and run seconds, as bench/results JSON.
 A reproduce run is not a ``bench/`` module (it takes many minutes and resumes across device
 calls); this reads what the run wrote. ``--limit-s`` records an invocation stopped at that
 time limit (it logs nothing itself): its command, the limit as its wall time, and the cells it
-left (those not logged by another invocation); repeat the pair for several. ``--previous``
+left (those not logged by another invocation), placed before the logged invocations (the
+ones that resumed it); repeat the pair for several, in the order they ran. ``--previous``
 prepends the invocations of an earlier record (cells made in another folder and copied in).
 """
 
@@ -51,13 +52,12 @@ def record(
     invocations = [
         json.loads(line) for line in inv_path.read_text().splitlines() if line.strip()
     ] if inv_path.exists() else []  # fmt: skip
-    for limit_s, command in limits:
-        invocations.append({"command": command, "wall_s": float(limit_s), "timed_out": True})
-    if len(limits) == 1 and not previous:  # the cells not logged are that invocation's
-        invocations[-1]["cells_run"] = len(cells) - sum(
-            i.get("cells_run", 0) for i in invocations[:-1]
-        )
-    invocations = [*previous, *invocations]
+    # a stopped invocation logs nothing and the next one resumes its cells, so the stopped
+    # ones go before the logged ones, in the order given
+    stopped = [{"command": c, "wall_s": float(t), "timed_out": True} for t, c in limits]
+    if len(stopped) == 1 and not previous:  # the cells not logged are that invocation's
+        stopped[0]["cells_run"] = len(cells) - sum(i.get("cells_run", 0) for i in invocations)
+    invocations = [*previous, *stopped, *invocations]
     rollouts = {}
     for c in cells:  # one rollout per controller and group of experiments
         key = f"{c['controller']}: {', '.join(c['group'])}"

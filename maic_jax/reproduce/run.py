@@ -64,7 +64,12 @@ DEFAULT_CONTROLLERS: tuple[str, ...] = (
     "maic-vae-ablated",
 )
 DEFAULT_EXPERIMENTS: tuple[str, ...] = ("vanilla", "inertial", "constraint", "human", "noisy")
-DEFAULT_ARMS = 4
+#: arms per cell by default: the CPU's small run, under 20 min on 2 cores. From an empty
+#: cache in float64 the whole protocol took 18.4 min at 3 arms and 23.0 min at 4
+#: (``bench/results/reproduce_default-cpu.json``, ``reproduce-cpu.json``): MAIC-VAE's camera
+#: and image decoder at 50 Hz are half of it and its time goes with the arms. A GPU run asks
+#: for more (``--arms 256``).
+DEFAULT_ARMS = 3
 DEFAULT_OUT = "runs/reproduce"
 #: the error curves keep at most this many time points (every k-th log tick)
 MAX_CURVE_POINTS = 2000
