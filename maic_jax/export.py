@@ -65,6 +65,7 @@ import numpy as np
 
 import maic_jax
 from maic_jax import panda
+from maic_jax.files import write_text_atomic
 from maic_jax.types import Controller, Goal, Obs
 
 #: Format tag written to (and checked by) the metadata.
@@ -530,9 +531,7 @@ def save(exported: ExportedController, out: str | Path) -> Path:
     for name, blob in exported.files.items():
         (out / name).write_bytes(blob)
     shutil.copyfile(Path(__file__).with_name(LOADER_FILE), out / LOADER_FILE)
-    tmp = out / (METADATA_FILE + ".tmp")
-    tmp.write_text(json.dumps(exported.metadata, indent=1) + "\n")
-    tmp.replace(out / METADATA_FILE)
+    write_text_atomic(out / METADATA_FILE, json.dumps(exported.metadata, indent=1) + "\n")
     return out
 
 

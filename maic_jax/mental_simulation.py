@@ -92,10 +92,7 @@ def imagine(
 
 def save_figures(res: dict, out_dir: str | Path, n_frames: int = 8, prefix: str = "mental"):
     """A strip of decoded images and a plot of the imagined joint (and image) errors."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from maic_jax.plots import plt  # the file-only Agg backend
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

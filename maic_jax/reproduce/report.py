@@ -683,15 +683,6 @@ def arms_csv(cells: Cells) -> str:
 # -- figures ---------------------------------------------------------------------------------
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save_small(fig, path: Path) -> None:
     """Save ``fig`` as a 256-colour palette PNG (about a third of the RGBA file's size)."""
     from PIL import Image
@@ -717,8 +708,8 @@ def goal_error_figure(experiment: str, cells: Cells, config: Mapping, path: Path
         ``path``.
     """
     from maic_jax import scenarios as scen
+    from maic_jax.plots import plt  # the file-only Agg backend
 
-    plt = _plt()
     fig, ax = plt.subplots(figsize=(7.5, 3.2), dpi=100)
     t_max = 0.0
     for c, per in cells.items():
@@ -761,8 +752,9 @@ def verdict_figure(verdict_list: Sequence, path: Path) -> Path:
     Returns:
         ``path``.
     """
-    plt = _plt()
     from matplotlib.patches import Rectangle
+
+    from maic_jax.plots import plt  # the file-only Agg backend
 
     n_parts = max([len(v.parts) for v in verdict_list] + [4])
     n = len(verdict_list)

@@ -63,7 +63,7 @@ import optax
 from jax.scipy.linalg import cho_solve, solve_triangular
 from jaxtyping import Array, Float
 
-from maic_jax import panda
+from maic_jax import cache, panda
 from maic_jax.files import write_bytes_atomic
 
 FORMAT = "maic_jax.gp"
@@ -517,8 +517,6 @@ def cache_dir() -> Path:
     Returns:
         ``$MAIC_JAX_CACHE``, else ``~/.cache/maic_jax`` (it may not exist).
     """
-    from maic_jax import cache
-
     return cache.root()
 
 
