@@ -38,10 +38,15 @@
 #                  next call (carry runs/lp-gpu); OUT/learned_precisions.tgz holds the folder
 #                  and the page; copy the printed preset values into the three controllers'
 #                  "learned" presets
+#   reproduce_rollouts  the reproduction's controllers without a slow step, each rollout
+#                  alone against all of them side by side in one program, compile and
+#                  per-tick run with nothing else running, 256 arms per cell
+#                  (reproduce_rollouts-gpu.json)
 #   reproduce      `maic reproduce --arms 256` with the full MVAE (checkpoints/mvae-full) into
 #                  runs/repro-gpu256 and docs/, time-boxed; a rerun resumes by cell (carry
 #                  runs/repro-gpu256); OUT/reproduce.tgz holds the folder and the docs, and
-#                  scripts/reproduce_record.py turns the folder into bench/results JSON
+#                  scripts/reproduce_record.py turns the folder into bench/results JSON; its
+#                  flags go to `maic reproduce` (e.g. --workers 2, --combine off)
 #
 # Options: --box S, the time box of each run (seconds; defaults below, under the call's 10
 # minutes); --probe N, every N s log GPU memory, the benchmark's busiest threads and, with
@@ -86,7 +91,7 @@ case $part in
   latency|mvae_train)
     if [ ${#flags[@]} -gt 0 ]; then echo "gpu_suite: $part takes no bench flags" >&2; exit 2; fi ;;
   plant|closed_loop|aic_ratio|memory_limit|arm_chunks|compile|loop_overhead|sweeps|gain_search) ;;
-  inertial_solver|reproduce|xla_flags|mpaif|learned_precisions) ;;
+  inertial_solver|reproduce|reproduce_rollouts|xla_flags|mpaif|learned_precisions) ;;
   a) echo "gpu_suite: part a is now 'latency'" >&2; exit 2 ;;
   b) echo "gpu_suite: part b is now 'plant' and 'closed_loop'" >&2; exit 2 ;;
   c|search) echo "gpu_suite: part $part is now 'gain_search'" >&2; exit 2 ;;
@@ -166,6 +171,7 @@ loop_overhead) run "${box:-200}" loop_overhead "${flags[@]}" ;;
 sweeps) run "${box:-150}" sweeps "${flags[@]}" ;;
 gain_search) run "${box:-540}" gain_search "${flags[@]}" ;;
 inertial_solver) run "${box:-240}" inertial_solver "${flags[@]}" ;;
+reproduce_rollouts) run "${box:-540}" reproduce_rollouts "${flags[@]}" ;;
 mpaif) run "${box:-150}" mpaif "${flags[@]}" ;;
 learned_precisions)
   echo "== learned precisions ($(date +%T))"

@@ -319,6 +319,21 @@ def _rows_reproduce(res):
     }
 
 
+def _rows_reproduce_rollouts(res):
+    for r in res.get("rows", []):
+        yield {
+            "rollout": r.get("rollout"),
+            "experiments": ", ".join(r.get("group", [])),
+            "arms/cell": r.get("arms_per_cell"),
+            "arms": r.get("batch"),
+            "lower s": r.get("lower_s"),
+            "compile s": r.get("compile_s"),
+            "us a tick": r.get("us_per_tick"),
+            "alone/combined (time a tick)": r.get("alone_over_combined"),
+            "compile s, alone summed": r.get("alone_compile_s"),
+        }
+
+
 def _rows_reproduce_cache(res):
     for case in ("cold", "cached"):
         r = res.get(case) or {}
@@ -353,6 +368,7 @@ ROWS: dict[str, Callable] = {
     "plant": _rows_plant,
     "reproduce": _rows_reproduce,
     "reproduce_cache": _rows_reproduce_cache,
+    "reproduce_rollouts": _rows_reproduce_rollouts,
     "step_latency": _rows_step_latency,
     "sweeps": _rows_sweeps,
     "table": _rows_table,
@@ -395,6 +411,8 @@ def _baseline(module: str, res: dict) -> str | None:
         return f"the same rollout, MuJoCo's default solver ({it} iterations, {ls} line-search)"
     if module == "sweeps":
         return "batch 1 (one arm)"
+    if module == "reproduce_rollouts":
+        return "each group's first row, every controller side by side in one rollout"
     if module == "reproduce_cache":
         return f"the cold invocation (empty cache); cached {_num(res.get('wall_ratio'))}x faster"
     if module == "loop_overhead":

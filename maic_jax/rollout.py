@@ -37,6 +37,9 @@ from maic_jax.types import Controller, Goal, Obs, PyTree
 PHASES = ("full", "transient", "steady")
 #: Errors accumulated per phase: name -> number of components per sample.
 ERRORS = {"goal": 7, "perception": 7, "ee": 1, "image": 1}
+#: readout key -> the error kind :func:`simulate` accumulates from it (``mu_q`` against the
+#: true joints, ``ee`` against the true flange position, ``image_err`` as it is)
+READOUT_ERRORS = {"mu_q": "perception", "ee": "ee", "image_err": "image"}
 
 
 class Timing(NamedTuple):
@@ -283,15 +286,16 @@ def simulate(
         ro = controller.readout(params, c.ctrl, obs)
         q_true, _ = plant_lib.true_state(ps)
         acc = dict(c.acc)
+        errs = {}
         if "mu_q" in ro:
-            acc["perception"] = _accumulate(acc["perception"], ro["mu_q"] - q_true, mask, True)
+            errs["mu_q"] = ro["mu_q"] - q_true
         if "ee" in ro:
-            ee_true = kinematics.flange_position(q_true)
-            err = jnp.linalg.norm(ro["ee"] - ee_true)[None]
-            acc["ee"] = _accumulate(acc["ee"], err, mask, True)
+            errs["ee"] = jnp.linalg.norm(ro["ee"] - kinematics.flange_position(q_true))[None]
         if "image_err" in ro:
-            err = jnp.reshape(ro["image_err"], (1,))
-            acc["image"] = _accumulate(acc["image"], err, mask, True)
+            errs["image_err"] = jnp.reshape(ro["image_err"], (1,))
+        for key, err in errs.items():
+            kind = READOUT_ERRORS[key]
+            acc[kind] = _accumulate(acc[kind], err, mask, True)
         row = None
         if log:
             row = {

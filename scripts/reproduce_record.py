@@ -59,8 +59,8 @@ def record(
         stopped[0]["cells_run"] = len(cells) - sum(i.get("cells_run", 0) for i in invocations)
     invocations = [*previous, *stopped, *invocations]
     rollouts = {}
-    for c in cells:  # one rollout per controller and group of experiments
-        key = f"{c['controller']}: {', '.join(c['group'])}"
+    for c in cells:  # one rollout per controller (or controllers side by side) and group
+        key = f"{' + '.join(c.get('rollout') or [c['controller']])}: {', '.join(c['group'])}"
         rollouts[key] = {k: round(float(v), 1) for k, v in c["seconds"].items()}
     n_total = len(DEFAULT_CONTROLLERS) * len(DEFAULT_EXPERIMENTS)
     out = {

@@ -200,6 +200,8 @@ def test_another_configuration_in_the_folder_is_refused(full_run, capsys):
         (["--duration", "-1"], "duration"),
         (["--seed", "-1"], "--seed"),
         (["--workers", "0"], "--workers"),
+        (["--autotune", "maybe"], "--autotune"),
+        (["--combine", "maybe"], "--combine"),
     ],
 )
 def test_bad_input_gives_one_line_before_work(extra, words, tmp_path, capsys):

@@ -497,8 +497,8 @@ def report_markdown(
     for v in analysis.verdicts:
         counts[v.outcome] = counts.get(v.outcome, 0) + 1
     jobs = {
-        (c, cell.group): sum(cell.seconds.values()) for c, per in cells.items()
-        for cell in per.values()
+        (cell.rollout or (c,), cell.group): sum(cell.seconds.values())
+        for c, per in cells.items() for cell in per.values()
     }  # fmt: skip
     compute_s = sum(jobs.values())
     md = [

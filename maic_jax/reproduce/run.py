@@ -10,7 +10,10 @@ Batching: as :mod:`maic_jax.experiments`, the experiments that share a plant str
 one compiled rollout per controller (all but ``inertial``, whose bottle adds degrees of
 freedom), their cells' arms side by side; ``inertial`` passes its per-arm model (the drawn
 bottle) as a batched argument, the others the plant's model as
-:func:`maic_jax.rollout.model_arg` chooses for the backend.
+:func:`maic_jax.rollout.model_arg` chooses for the backend. On an accelerator the
+controllers without a slow step also share one rollout per group of experiments
+(:mod:`maic_jax.controllers.combined`, ``combine``): a tick there costs its kernel launches,
+most of them the plant's, which the combined controllers then launch once.
 
 Resume: each finished cell is written to ``OUT/cells/<controller>__<experiment>.json``
 (per-arm metrics, drawn values, the error curve's quartiles over arms) with the hash of the
@@ -37,9 +40,10 @@ import os
 import shlex
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -75,6 +79,8 @@ DEFAULT_OUT = "runs/reproduce"
 MAX_CURVE_POINTS = 2000
 #: log period of the rollouts, ticks (100 Hz at 1 kHz)
 LOG_EVERY = 10
+#: ``autotune`` policies: XLA:GPU's autotuners for every rollout, none, or by controller
+AUTOTUNE = ("auto", "on", "off")
 
 
 class Cell(NamedTuple):
@@ -93,6 +99,9 @@ class Cell(NamedTuple):
         group: the experiments run in the same compiled rollout.
         seconds: the group's ``build`` (draws, tracing, lowering), ``compile`` and ``run``
             wall times (s).
+        rollout: the controllers whose arms ran in the same compiled rollout (side by side,
+            :func:`run_group`; this one's name alone if none other); empty in cell files
+            that predate it.
     """
 
     controller: str
@@ -102,6 +111,7 @@ class Cell(NamedTuple):
     curve: dict[str, np.ndarray]
     group: tuple[str, ...]
     seconds: dict[str, float]
+    rollout: tuple[str, ...] = ()
 
     @property
     def n_arms(self) -> int:
@@ -140,6 +150,8 @@ def run_config(
     quick: bool,
     duration_s: float | None,
     ranges: DrawRanges,
+    autotune: str = "auto",
+    combine: bool = False,
 ) -> dict:
     """Everything that determines a cell's numbers besides its controller and experiment.
 
@@ -149,6 +161,11 @@ def run_config(
         quick: the short protocol.
         duration_s: simulated seconds (None: the whole protocol).
         ranges: the draw ranges.
+        autotune: the :data:`AUTOTUNE` policy (an accelerator's: the kernels it picks round
+            differently; the CPU has no autotuners, so it is not in a CPU configuration).
+        combine: controllers side by side in one rollout (:func:`run_group`); on an
+            accelerator in the configuration, since a rollout's shapes set its float32
+            rounding.
 
     Returns:
         A JSON-able dict (hashed by :func:`config_hash`).
@@ -165,6 +182,8 @@ def run_config(
         # trajectory under any cap it fits); in float32 on a GPU it ran to the cap, which
         # then sets the cells' rounding
         extra["bottle_solver"] = [scen.BOTTLE_SOLVER_ITERATIONS, scen.BOTTLE_SOLVER_LS_ITERATIONS]
+        extra["autotune"] = autotune
+        extra["combine"] = bool(combine)
     return {
         **extra,
         "format": FORMAT,
@@ -344,6 +363,7 @@ def cell_to_json(cell: Cell, hash_: str, fingerprint: str | None = None) -> dict
         "experiment": cell.experiment,
         "n_arms": cell.n_arms,
         "group": list(cell.group),
+        "rollout": list(cell.rollout),
         "seconds": cell.seconds,
         "arms": {k: _num_list(v) for k, v in cell.arms.items()},
         "draws": {k: _num_list(v) for k, v in cell.draws.items()},
@@ -368,6 +388,7 @@ def cell_from_json(doc: Mapping) -> Cell:
         curve={k: _from_list(v) for k, v in doc["curve"].items()},
         group=tuple(doc["group"]),
         seconds=dict(doc["seconds"]),
+        rollout=tuple(doc.get("rollout", ())),
     )
 
 
@@ -494,48 +515,145 @@ def curve_quartiles(t: np.ndarray, e: np.ndarray, failed: np.ndarray) -> dict[st
     return {"t": t[::stride], "q25": q25[::stride], "median": med[::stride], "q75": q75[::stride]}
 
 
-def run_group(
-    controller,
-    params,
+def compiler_options(controller, autotune: str = "auto") -> dict[str, object]:
+    """The XLA options a rollout of ``controller`` compiles with under an :data:`AUTOTUNE`
+    policy.
+
+    On a GPU, XLA's autotuners compile and time candidate kernels for the matrix products
+    and convolutions while compiling. ``"auto"`` turns them off
+    (``xla_gpu_autotune_level=0``, XLA's default kernels) for the controllers without a
+    camera and keeps them for those with one: there they pick the image decoder's kernels,
+    which run several times slower without them (``docs/performance.md``), while the other
+    rollouts' products are small and latency-bound, and their candidates cost the compile
+    minutes (MAIC-GP's inertial rollout on an H100: 228 s with them, 17 s without;
+    ``bench/results/reproduce_256-gpu.json``, ``reproduce_256_autotune-gpu.json``). The CPU
+    has no autotuners: no options.
+
+    Args:
+        controller: the :class:`~maic_jax.types.Controller`.
+        autotune: ``"auto"``, ``"on"`` (XLA's default) or ``"off"``.
+
+    Returns:
+        Options for ``jax.stages.Lowered.compile``.
+    """
+    import jax
+
+    if autotune not in AUTOTUNE:
+        raise ValueError(f"autotune must be one of {', '.join(AUTOTUNE)}, got {autotune!r}")
+    if jax.default_backend() != "gpu":
+        return {}
+    off = autotune == "off" or (autotune == "auto" and "image" not in controller.senses)
+    return {"xla_gpu_autotune_level": 0} if off else {}
+
+
+class CompileOnce:
+    """Compiles each distinct program once among threads.
+
+    Rollouts whose controllers differ in their params only (``maic-gp`` and
+    ``maic-gp-ablated``) lower to the same program; started side by side, both would compile
+    it (the persistent cache holds a program only once it is compiled). The first caller of a
+    program (its StableHLO text and options) compiles it, later callers wait for it.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._programs: dict[str, Future] = {}
+
+    def __call__(self, lowered, options: Mapping[str, object]):
+        """The compiled program of ``lowered`` with ``options``.
+
+        Args:
+            lowered: a ``jax.stages.Lowered``.
+            options: XLA options (:func:`compiler_options`).
+
+        Returns:
+            The ``jax.stages.Compiled``.
+        """
+        text = lowered.as_text() + json.dumps(dict(options), sort_keys=True)
+        key = hashlib.sha256(text.encode()).hexdigest()
+        with self._lock:
+            fut = self._programs.get(key)
+            first = fut is None
+            if first:
+                fut = self._programs[key] = Future()
+        if first:
+            try:
+                fut.set_result(lowered.compile(dict(options)))
+            except BaseException as e:  # the waiting threads get the error too
+                fut.set_exception(e)
+                raise
+        return fut.result()
+
+
+class GroupRollout(NamedTuple):
+    """A lowered rollout of :func:`run_group` (what :func:`lower_group` makes).
+
+    Attributes:
+        controller: the controller run (several combined into one).
+        lowered: the rollout, lowered (``jax.stages.Lowered``).
+        args: its arguments.
+        drawn: the experiments' :class:`~maic_jax.reproduce.draws.ArmDraws`, in order.
+        dtype: the float dtype.
+    """
+
+    controller: Any
+    lowered: Any
+    args: tuple
+    drawn: list
+    dtype: Any
+
+
+def lower_group(
+    controllers: Sequence,
+    params: Sequence,
     scs: Sequence,
     *,
     n_arms: int,
     seed: int,
     duration_s: float | None,
     ranges: DrawRanges,
-) -> dict[str, Cell]:
-    """Run the cells of one controller on experiments of one plant structure, one batch.
-
-    The batch holds ``len(scs) * n_arms`` arms, experiment-major. A model batched per arm
-    (the bottle's draws) is passed with its ``in_axes``; otherwise the plant's model as
-    :func:`maic_jax.rollout.model_arg` picks.
+) -> GroupRollout:
+    """Draw, trace and lower :func:`run_group`'s rollout, without compiling or running it.
 
     Args:
-        controller: the :class:`~maic_jax.types.Controller`.
-        params: its params (validated).
-        scs: the scenarios (as run: after ``quick``), one plant structure and timing.
+        controllers: as :func:`run_group`.
+        params: their params.
+        scs: the scenarios, one plant structure and timing.
         n_arms: arms per cell.
         seed: the run's seed.
         duration_s: simulated seconds (None: the whole protocol).
         ranges: the draw ranges.
 
     Returns:
-        experiment -> :class:`Cell`.
+        The :class:`GroupRollout`: the (combined) controller, the lowered rollout, its
+        arguments, the draws.
     """
     import jax
     import jax.numpy as jnp
 
-    from maic_jax import experiments, metrics, rollout
+    from maic_jax import experiments, rollout
     from maic_jax import scenarios as scen
+    from maic_jax.controllers import combined
 
-    t0 = time.perf_counter()
+    controllers, params = list(controllers), list(params)
+    if len(controllers) == 1:
+        controller, run_params, params_axes = controllers[0], params[0], None
+    else:
+        controller = combined.combine(controllers)
+        run_params = combined.combined_params(params, [len(scs) * n_arms])
+        params_axes = combined.PARAMS_IN_AXES
+    n_ctrl = len(controllers)
     plant = scen.build_plant(scs[0])
     dtype = plant.model.opt.timestep.dtype
     camera = experiments._camera_for(controller, plant)
     tm = rollout.timing(scs[0], plant.dt, duration_s, LOG_EVERY, block=controller.slow_every)
     drawn = [draws_lib.draw_arms(sc, plant, n_arms, seed, ranges) for sc in scs]
-    dist = jax.tree.map(lambda *x: jnp.concatenate(x), *(d.dist for d in drawn))
-    keys = jnp.concatenate([d.keys for d in drawn])
+
+    def per_arm(*xs):  # the experiments' arms, then the same again for each controller
+        return jnp.concatenate(list(xs) * n_ctrl)
+
+    dist = jax.tree.map(per_arm, *(d.dist for d in drawn))
+    keys = per_arm(*(d.keys for d in drawn))
     axes = None
     model = rollout.model_arg(plant)
     if any(d.model is not None for d in drawn):
@@ -545,38 +663,102 @@ def run_group(
         def stack(ax, *xs):
             if ax is None:
                 return xs[0]
-            return jnp.concatenate(
-                [x if m is not plant.model else jnp.broadcast_to(x, (n_arms,) + x.shape)
-                 for x, m in zip(xs, models, strict=True)]
+            return per_arm(
+                *[x if m is not plant.model else jnp.broadcast_to(x, (n_arms,) + x.shape)
+                  for x, m in zip(xs, models, strict=True)]
             )  # fmt: skip
 
         model = jax.tree.map(stack, axes, *models, is_leaf=lambda x: x is None)
     goals = rollout.make_goals(scs[0], controller.senses, dtype, camera)
-    runner = rollout.make_runner(plant, controller, tm, camera=camera, model_in_axes=axes, log=True)
-    args = (params, dist, keys, model, goals, jnp.asarray(scs[0].start, dtype))
-    lowered = runner.lower(*args)
+    runner = rollout.make_runner(
+        plant, controller, tm, camera=camera, params_in_axes=params_axes, model_in_axes=axes,
+        log=True,
+    )  # fmt: skip
+    args = (run_params, dist, keys, model, goals, jnp.asarray(scs[0].start, dtype))
+    return GroupRollout(controller, runner.lower(*args), args, drawn, dtype)
+
+
+def run_group(
+    controllers: Sequence,
+    params: Sequence,
+    scs: Sequence,
+    *,
+    n_arms: int,
+    seed: int,
+    duration_s: float | None,
+    ranges: DrawRanges,
+    autotune: str = "auto",
+    compile_once: CompileOnce | None = None,
+) -> dict[tuple[str, str], Cell]:
+    """Run the cells of some controllers on experiments of one plant structure, one batch.
+
+    The batch holds ``len(controllers) * len(scs) * n_arms`` arms, controller-major, then
+    experiment-major; every controller's arms see the same draws. Several controllers run
+    side by side in one program (:func:`maic_jax.controllers.combined.combine`), each arm
+    driven by its own. A model batched per arm (the bottle's draws) is passed with its
+    ``in_axes``; otherwise the plant's model as :func:`maic_jax.rollout.model_arg` picks.
+
+    Args:
+        controllers: the :class:`~maic_jax.types.Controller` s (several: each
+            :func:`~maic_jax.controllers.combined.can_combine`).
+        params: their params (validated), in the same order.
+        scs: the scenarios (as run: after ``quick``), one plant structure and timing.
+        n_arms: arms per cell.
+        seed: the run's seed.
+        duration_s: simulated seconds (None: the whole protocol).
+        ranges: the draw ranges.
+        autotune: the :data:`AUTOTUNE` policy (:func:`compiler_options`).
+        compile_once: shares compiled programs with other groups (None: compile here).
+
+    Returns:
+        (controller, experiment) -> :class:`Cell`.
+    """
+    import jax
+
+    from maic_jax import metrics, rollout
+    from maic_jax.controllers import combined
+
+    t0 = time.perf_counter()
+    controllers, params = list(controllers), list(params)
+    g = lower_group(
+        controllers, params, scs, n_arms=n_arms, seed=seed, duration_s=duration_s, ranges=ranges
+    )
     t1 = time.perf_counter()
-    compiled = lowered.compile()
+    options = compiler_options(g.controller, autotune)
+    compiled = (compile_once or CompileOnce())(g.lowered, options)
     t2 = time.perf_counter()
-    res = jax.device_get(compiled(*args)._replace(final_ctrl=None))
+    res = jax.device_get(compiled(*g.args)._replace(final_ctrl=None))
     t3 = time.perf_counter()
     seconds = {"build": t1 - t0, "compile": t2 - t1, "run": t3 - t2}
     group = tuple(sc.name for sc in scs)
+    names = tuple(c.name for c in controllers)
     out = {}
-    for i, (sc, d) in enumerate(zip(scs, drawn, strict=True)):
-        sl = slice(i * n_arms, (i + 1) * n_arms)
-        pick = lambda tree, sl=sl: jax.tree.map(lambda x: np.asarray(x)[sl], tree)  # noqa: E731
-        per_arm = metrics.arm_metrics(pick(res.acc), pick(res.flags))
-        t, e = arm_curves(pick(res.logs), sc.goals_array)
-        out[sc.name] = Cell(
-            controller=controller.name,
-            experiment=sc.name,
-            arms={k: np.asarray(v) for k, v in per_arm.items()},
-            draws=dict(d.values),
-            curve=curve_quartiles(t, e, per_arm["failed"]),
-            group=group,
-            seconds=seconds,
-        )
+    for k, (ctrl, p) in enumerate(zip(controllers, params, strict=True)):
+        # a combined run accumulated every arm's readout keys; an arm keeps the error
+        # kinds its own controller reports, the others as never accumulated
+        has = combined.readout_keys(ctrl, p, g.dtype) if len(controllers) > 1 else None
+        dropped = [] if has is None else [
+            kind for key, kind in rollout.READOUT_ERRORS.items() if key not in has
+        ]  # fmt: skip
+        for i, (sc, d) in enumerate(zip(scs, g.drawn, strict=True)):
+            lo = (k * len(scs) + i) * n_arms
+            sl = slice(lo, lo + n_arms)
+            pick = lambda tree, sl=sl: jax.tree.map(lambda x: np.asarray(x)[sl], tree)  # noqa: E731
+            acc = pick(res.acc)
+            for kind in dropped:
+                acc[kind] = {name: np.zeros_like(v) for name, v in acc[kind].items()}
+            arm = metrics.arm_metrics(acc, pick(res.flags))
+            t, e = arm_curves(pick(res.logs), sc.goals_array)
+            out[(ctrl.name, sc.name)] = Cell(
+                controller=ctrl.name,
+                experiment=sc.name,
+                arms={name: np.asarray(v) for name, v in arm.items()},
+                draws=dict(d.values),
+                curve=curve_quartiles(t, e, arm["failed"]),
+                group=group,
+                seconds=seconds,
+                rollout=names,
+            )
     return out
 
 
@@ -603,6 +785,53 @@ def controller_params(name: str) -> object:
     return p if ctrl.validate is None else ctrl.validate(p)
 
 
+def plan_jobs(
+    pending: Sequence[tuple[str, str]],
+    *,
+    quick: bool,
+    params: Mapping[str, object],
+    combine: bool,
+) -> list[tuple[list, list, list]]:
+    """The rollouts that make the ``pending`` (controller, experiment) cells.
+
+    One per controller and group of experiments of one plant structure
+    (:func:`maic_jax.experiments._group`); with ``combine``, the controllers that
+    :func:`~maic_jax.controllers.combined.can_combine` and have the same pending group share
+    one.
+
+    Args:
+        pending: the cells to make.
+        quick: the short protocol.
+        params: controller name -> its params.
+        combine: run combinable controllers side by side.
+
+    Returns:
+        ``(controllers, their params, scenarios)`` per rollout, in the order first met.
+    """
+    from maic_jax import controllers as registry
+    from maic_jax import experiments as exp_lib
+    from maic_jax.controllers import combined
+
+    by_ctrl: dict[str, list[str]] = {}
+    for c, e in pending:
+        by_ctrl.setdefault(c, []).append(e)
+    jobs: list[tuple[list, list, list]] = []
+    shared: dict[tuple[str, ...], tuple[list, list, list]] = {}
+    for name, exps in by_ctrl.items():
+        ctrl = registry.get(name)
+        together = combine and combined.can_combine(ctrl)
+        for g in exp_lib._group(_protocol(exps, quick)):
+            key = tuple(sc.name for sc in g)
+            if together and key in shared:
+                shared[key][0].append(ctrl)
+                shared[key][1].append(params[name])
+                continue
+            jobs.append(([ctrl], [params[name]], g))
+            if together:
+                shared[key] = jobs[-1]
+    return jobs
+
+
 def _run_cells(
     pending: Sequence[tuple[str, str]],
     *,
@@ -613,28 +842,25 @@ def _run_cells(
     ranges: DrawRanges,
     workers: int,
     params: Mapping[str, object],
-    on_cells: Callable[[dict[str, Cell], float], None],
+    on_cells: Callable[[dict[tuple[str, str], Cell], float], None],
+    autotune: str = "auto",
+    combine: bool = False,
 ) -> None:
     """Run the pending cells, grouped by controller and plant structure, ``workers`` jobs at a
     time (tracing holds the GIL, XLA's compiles and runs release it), each controller with
-    ``params[name]``; ``on_cells`` gets each job's cells (in the calling thread) as it
-    finishes."""
-    from maic_jax import controllers as registry
-    from maic_jax import experiments as exp_lib
+    ``params[name]``, each distinct program compiled once (:class:`CompileOnce`); with
+    ``combine`` the controllers that can (:func:`~maic_jax.controllers.combined.can_combine`)
+    run side by side, one job per group of experiments. ``on_cells`` gets each job's cells
+    (in the calling thread) as it finishes."""
+    jobs = plan_jobs(pending, quick=quick, params=params, combine=combine)
+    compile_once = CompileOnce()
 
-    by_ctrl: dict[str, list[str]] = {}
-    for c, e in pending:
-        by_ctrl.setdefault(c, []).append(e)
-    jobs = []
-    for name, exps in by_ctrl.items():
-        ctrl = registry.get(name)
-        jobs += [(ctrl, params[name], g) for g in exp_lib._group(_protocol(exps, quick))]
-
-    def job(ctrl, p, group):
+    def job(ctrls, ps, group):
         t0 = time.perf_counter()
         cells = run_group(
-            ctrl, p, group, n_arms=n_arms, seed=seed, duration_s=duration_s, ranges=ranges
-        )
+            ctrls, ps, group, n_arms=n_arms, seed=seed, duration_s=duration_s, ranges=ranges,
+            autotune=autotune, compile_once=compile_once,
+        )  # fmt: skip
         return cells, time.perf_counter() - t0
 
     import jax
@@ -645,9 +871,10 @@ def _run_cells(
         """Longest first, so that no worker idles at the end: image controllers, then on the
         CPU the bigger groups (time goes with arms), on an accelerator the bottle's groups
         (time goes with the tick's latency, longest for its constraint solve)."""
-        ctrl, _, group = jobs[i]
+        ctrls, _, group = jobs[i]
+        image = any("image" in c.senses for c in ctrls)
         bottle = any(sc.bottle is not None for sc in group)
-        return ("image" not in ctrl.senses, on_cpu or not bottle, -len(group), i)
+        return (not image, on_cpu or not bottle, -len(group) * len(ctrls), i)
 
     pool = ThreadPoolExecutor(max_workers=max(1, workers))
     try:
@@ -739,6 +966,8 @@ def reproduce(
     cache: bool = True,
     docs: str | Path | None = None,
     workers: int | None = None,
+    autotune: str = "auto",
+    combine: bool | None = None,
     progress: Callable[[str], None] | None = None,
     command: str | None = None,
 ) -> ReproductionResult:
@@ -762,6 +991,12 @@ def reproduce(
         docs: also write ``docs/reproduction.md`` with its figures in ``docs/img/``.
         workers: rollouts built, compiled and run at once (threads; default
             :func:`default_workers`); the numbers do not depend on it.
+        autotune: XLA:GPU's autotuners, an :data:`AUTOTUNE` policy (:func:`compiler_options`);
+            on a GPU it is part of the configuration, on the CPU it does nothing.
+        combine: run the controllers that can side by side in one rollout per group of
+            experiments (:func:`run_group`; None: on an accelerator, whose rollouts are bound
+            by the plant's kernel launches, not on the CPU, whose time goes with the
+            arithmetic of every controller on every arm).
         progress: called with a line per finished group.
         command: the command line shown in the report (default: this function's call).
 
@@ -777,13 +1012,22 @@ def reproduce(
     scenarios = list(DEFAULT_EXPERIMENTS if scenarios is None else scenarios)
     workers = default_workers() if workers is None else workers
     _check_positive_int(workers, "workers")
+    if autotune not in AUTOTUNE:
+        raise ValueError(f"autotune must be one of {', '.join(AUTOTUNE)}, got {autotune!r}")
+    if combine is None:
+        import jax
+
+        combine = jax.default_backend() != "cpu"
     out = check_inputs(controllers, scenarios, n_arms, out, duration_s, seed)
     draws_lib.check_ranges(ranges)
     if docs is not None:
         _check_writable(Path(docs) / "img")
     t_start = time.perf_counter()
     cache_path = enable_compilation_cache(cache)
-    config = run_config(n_arms=n_arms, seed=seed, quick=quick, duration_s=duration_s, ranges=ranges)
+    config = run_config(
+        n_arms=n_arms, seed=seed, quick=quick, duration_s=duration_s, ranges=ranges,
+        autotune=autotune, combine=combine,
+    )  # fmt: skip
     hash_ = config_hash(config)
     _prepare_out(out, config, hash_, fresh)
     if command is None:
@@ -802,16 +1046,17 @@ def reproduce(
     if progress and done:
         progress(f"resuming: {len(done)} cell(s) already in {out / 'cells'}")
 
-    def on_cells(cells: dict[str, Cell], seconds: float) -> None:
-        for e, cell in cells.items():
-            doc = cell_to_json(cell, hash_, fingerprints[cell.controller])
-            write_text_atomic(cell_path(out, cell.controller, e), json.dumps(doc))
-            done[(cell.controller, e)] = cell
+    def on_cells(cells: dict[tuple[str, str], Cell], seconds: float) -> None:
+        for (c, e), cell in cells.items():
+            doc = cell_to_json(cell, hash_, fingerprints[c])
+            write_text_atomic(cell_path(out, c, e), json.dumps(doc))
+            done[(c, e)] = cell
         if progress:
-            name = next(iter(cells.values())).controller
+            names = ", ".join(dict.fromkeys(c for c, _ in cells))
+            exps = ", ".join(dict.fromkeys(e for _, e in cells))
             progress(
-                f"[{len(done)}/{len(controllers) * len(scenarios)}] {name}: "
-                f"{', '.join(cells)} ({seconds:.1f} s)"
+                f"[{len(done)}/{len(controllers) * len(scenarios)}] {names}: {exps} "
+                f"({seconds:.1f} s)"
             )
 
     _run_cells(
@@ -824,6 +1069,8 @@ def reproduce(
         workers=workers,
         params=params,
         on_cells=on_cells,
+        autotune=autotune,
+        combine=combine,
     )
     cells = {c: {e: done[(c, e)] for e in scenarios} for c in controllers}
     analysis = report.analyse(cells)
@@ -836,6 +1083,8 @@ def reproduce(
         "precision": config["precision"],
         "wall_s": time.perf_counter() - t_start,
         "workers": workers,
+        "autotune": autotune,
+        "combine": combine,
         "cells_run": [f"{c}/{e}" for c, e in pending],
         "cells_resumed": resumed,
         "compilation_cache": None if cache_path is None else str(cache_path),
@@ -955,6 +1204,10 @@ def canonical_command(args: argparse.Namespace) -> str:
         parts.append("--quick")
     if args.duration is not None:
         parts += ["--duration", f"{args.duration:g}"]
+    if args.autotune != "auto":
+        parts += ["--autotune", args.autotune]
+    if args.combine != "auto":
+        parts += ["--combine", args.combine]
     if args.docs:
         parts += ["--docs", str(args.docs)]
     return " ".join(shlex.quote(p) for p in parts)
@@ -1000,6 +1253,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             cache=not args.no_cache,
             docs=args.docs,
             workers=args.workers,
+            autotune=args.autotune,
+            combine={"auto": None, "on": True, "off": False}[args.combine],
             progress=progress,
             command=canonical_command(args),
         )
@@ -1076,6 +1331,16 @@ def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--workers", type=_int, default=None,
         help="rollouts built, compiled and run at once (threads; default 2 on the CPU, 8 on "
         "a GPU); the numbers do not depend on it",
+    )  # fmt: skip
+    p.add_argument(
+        "--autotune", choices=AUTOTUNE, default="auto",
+        help="XLA:GPU's autotuners: on, off, or auto (off but for the camera controllers, "
+        "whose image decoder needs them); nothing on the CPU",
+    )  # fmt: skip
+    p.add_argument(
+        "--combine", choices=("auto", "on", "off"), default="auto",
+        help="run the controllers without a slow step side by side, one rollout per group "
+        "of experiments (auto: on an accelerator, not on the CPU)",
     )  # fmt: skip
     p.add_argument(
         "--fresh",
