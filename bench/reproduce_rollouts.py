@@ -33,13 +33,12 @@ from maic_jax.reproduce.draws import DrawRanges
 DEFAULT_CONTROLLERS = ("ic", "aic", "uaic", "maic-gp", "maic-gp-ablated")
 
 
-def _one(names, group, n_arms: int, n_steps: int) -> dict:
+def _one(names, group, n_arms: int, n_steps: int, dt: float) -> dict:
     ctrls = [registry.get(n) for n in names]
     params = [repro.controller_params(n) for n in names]
-    plant = scen.build_plant(group[0])
     t0 = time.perf_counter()
     g = repro.lower_group(
-        ctrls, params, group, n_arms=n_arms, seed=0, duration_s=n_steps * plant.dt,
+        ctrls, params, group, n_arms=n_arms, seed=0, duration_s=n_steps * dt,
         ranges=DrawRanges(),
     )  # fmt: skip
     t1 = time.perf_counter()
@@ -74,12 +73,13 @@ def run(quick: bool = False, controllers=None, batches=None, steps: int | None =
     rows = []
     for n in arms:
         for group in groups[:1] if quick else groups:
-            both = _one(names, group, n, n_steps)
+            dt = scen.build_plant(group[0]).dt  # the group's control period
+            both = _one(names, group, n, n_steps, dt)
             rows.append(both)
             save_partial("reproduce_rollouts", {"rows": rows, "n_steps": n_steps})
             alone = []
             for name in names:
-                alone.append(_one([name], group, n, n_steps))
+                alone.append(_one([name], group, n, n_steps, dt))
                 rows.append(alone[-1])
                 save_partial("reproduce_rollouts", {"rows": rows, "n_steps": n_steps})
             both["alone_over_combined"] = float(

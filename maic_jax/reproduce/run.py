@@ -515,6 +515,11 @@ def curve_quartiles(t: np.ndarray, e: np.ndarray, failed: np.ndarray) -> dict[st
     return {"t": t[::stride], "q25": q25[::stride], "median": med[::stride], "q75": q75[::stride]}
 
 
+def _check_autotune(autotune: object) -> None:
+    if autotune not in AUTOTUNE:
+        raise ValueError(f"autotune must be one of {', '.join(AUTOTUNE)}, got {autotune!r}")
+
+
 def compiler_options(controller, autotune: str = "auto") -> dict[str, object]:
     """The XLA options a rollout of ``controller`` compiles with under an :data:`AUTOTUNE`
     policy.
@@ -538,8 +543,7 @@ def compiler_options(controller, autotune: str = "auto") -> dict[str, object]:
     """
     import jax
 
-    if autotune not in AUTOTUNE:
-        raise ValueError(f"autotune must be one of {', '.join(AUTOTUNE)}, got {autotune!r}")
+    _check_autotune(autotune)
     if jax.default_backend() != "gpu":
         return {}
     off = autotune == "off" or (autotune == "auto" and "image" not in controller.senses)
@@ -1012,8 +1016,7 @@ def reproduce(
     scenarios = list(DEFAULT_EXPERIMENTS if scenarios is None else scenarios)
     workers = default_workers() if workers is None else workers
     _check_positive_int(workers, "workers")
-    if autotune not in AUTOTUNE:
-        raise ValueError(f"autotune must be one of {', '.join(AUTOTUNE)}, got {autotune!r}")
+    _check_autotune(autotune)
     if combine is None:
         import jax
 
