@@ -38,10 +38,10 @@
 #                  next call (carry runs/lp-gpu); OUT/learned_precisions.tgz holds the folder
 #                  and the page; copy the printed preset values into the three controllers'
 #                  "learned" presets
-#   reproduce_rollouts  the reproduction's controllers without a slow step, each rollout
-#                  alone against all of them side by side in one program, compile and
-#                  per-tick run with nothing else running, 256 arms per cell
-#                  (reproduce_rollouts-gpu.json)
+#   reproduce_rollouts  the reproduction's controllers without a slow step (the MVAE of
+#                  MAIC-VAE's ablation: checkpoints/mvae-full), each rollout alone against
+#                  all of them side by side in one program, compile and per-tick run with
+#                  nothing else running, 256 arms per cell (reproduce_rollouts-gpu.json)
 #   reproduce      `maic reproduce --arms 256` with the full MVAE (checkpoints/mvae-full) into
 #                  runs/repro-gpu256 and docs/, time-boxed; a rerun resumes by cell (carry
 #                  runs/repro-gpu256); OUT/reproduce.tgz holds the folder and the docs, and
@@ -171,7 +171,11 @@ loop_overhead) run "${box:-200}" loop_overhead "${flags[@]}" ;;
 sweeps) run "${box:-150}" sweeps "${flags[@]}" ;;
 gain_search) run "${box:-540}" gain_search "${flags[@]}" ;;
 inertial_solver) run "${box:-240}" inertial_solver "${flags[@]}" ;;
-reproduce_rollouts) run "${box:-540}" reproduce_rollouts "${flags[@]}" ;;
+reproduce_rollouts)
+  # MAIC-VAE's ablation reads the MVAE: the reproduction's, the full one
+  export MAIC_JAX_MVAE=checkpoints/mvae-full
+  run "${box:-540}" reproduce_rollouts "${flags[@]}"
+  ;;
 mpaif) run "${box:-150}" mpaif "${flags[@]}" ;;
 learned_precisions)
   echo "== learned precisions ($(date +%T))"

@@ -322,7 +322,7 @@ def _rows_reproduce(res):
 def _rows_reproduce_rollouts(res):
     for r in res.get("rows", []):
         yield {
-            "rollout": r.get("rollout"),
+            "rollout": (r.get("rollout") or "") + (" (separate)" if r.get("separate") else ""),
             "experiments": ", ".join(r.get("group", [])),
             "arms/cell": r.get("arms_per_cell"),
             "arms": r.get("batch"),
@@ -412,7 +412,12 @@ def _baseline(module: str, res: dict) -> str | None:
     if module == "sweeps":
         return "batch 1 (one arm)"
     if module == "reproduce_rollouts":
-        return "each group's first row, every controller side by side in one rollout"
+        text = "each group's first row, every controller side by side in one rollout"
+        card = res.get("protocol_card_s")
+        if card:  # that row and the separate ones, over the whole protocol
+            sums = ", ".join(f"{_num(v)} s at {k} arms a cell" for k, v in card.items())
+            text += f"; the full protocol's card time (it and the separate rows): {sums}"
+        return text
     if module == "reproduce_cache":
         return f"the cold invocation (empty cache); cached {_num(res.get('wall_ratio'))}x faster"
     if module == "loop_overhead":

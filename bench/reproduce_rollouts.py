@@ -11,6 +11,13 @@ baseline of the same run: ``alone_over_combined`` is the summed per-tick time of
 controllers alone over the combined one's, the card's (or the cores') work that running
 side by side saves.
 
+Right after each group's combined row come the reproduction's controllers that never
+combine (MAIC-VAE, the MPC: a slow step of their own), alone (``separate`` rows), and
+``protocol_card_s`` adds up, per group of each ``--batches`` size, the combined row's and
+the separate rows' time a tick over the full protocol's ticks (80 s of 1 ms ticks): on an
+accelerator (where ``maic reproduce`` combines) the card time of a whole run at that size,
+the floor of its wall time when the rollouts take turns on the card, before any compile.
+
     python -m bench --only reproduce_rollouts [--controllers ic,aic,...] [--batches 256]
         [--steps 2000]
 """
@@ -25,12 +32,18 @@ import numpy as np
 from bench.common import save_partial
 from maic_jax import controllers as registry
 from maic_jax import experiments as exp_lib
+from maic_jax import rollout
 from maic_jax import scenarios as scen
+from maic_jax.controllers import combined
 from maic_jax.reproduce import run as repro
 from maic_jax.reproduce.draws import DrawRanges
 
 #: the reproduction's controllers that can run side by side
-DEFAULT_CONTROLLERS = ("ic", "aic", "uaic", "maic-gp", "maic-gp-ablated")
+DEFAULT_CONTROLLERS = tuple(
+    n for n in repro.DEFAULT_CONTROLLERS if combined.can_combine(registry.get(n))
+)
+#: and those that run alone (a slow step or the camera)
+SEPARATE_CONTROLLERS = tuple(n for n in repro.DEFAULT_CONTROLLERS if n not in DEFAULT_CONTROLLERS)
 
 
 def _one(names, group, n_arms: int, n_steps: int, dt: float) -> dict:
@@ -70,20 +83,37 @@ def run(quick: bool = False, controllers=None, batches=None, steps: int | None =
     arms = list(batches or ([256] if gpu else [2]))
     groups = exp_lib._group([scen.get(e) for e in repro.DEFAULT_EXPERIMENTS])
     groups.sort(key=len, reverse=True)  # the four-experiment group first
-    rows = []
+    separate = [] if quick or controllers else list(SEPARATE_CONTROLLERS)
+    rows: list[dict] = []
+    card: dict[str, float] = {}
+
+    def save():
+        extra = {"protocol_card_s": card} if separate and gpu else {}
+        save_partial("reproduce_rollouts", {"rows": rows, "n_steps": n_steps, **extra})
+
     for n in arms:
         for group in groups[:1] if quick else groups:
             dt = scen.build_plant(group[0]).dt  # the group's control period
             both = _one(names, group, n, n_steps, dt)
             rows.append(both)
-            save_partial("reproduce_rollouts", {"rows": rows, "n_steps": n_steps})
+            save()
+            tick_us = both["us_per_tick"]
+            for name in separate:
+                rows.append({**_one([name], group, n, n_steps, dt), "separate": True})
+                tick_us += rows[-1]["us_per_tick"]
+                save()
+            if separate and gpu:  # the whole protocol's ticks of this group, on its card
+                ticks = rollout.timing(group[0], dt).n_steps
+                card[str(n)] = card.get(str(n), 0.0) + 1e-6 * tick_us * ticks
+                save()
             alone = []
             for name in names:
                 alone.append(_one([name], group, n, n_steps, dt))
                 rows.append(alone[-1])
-                save_partial("reproduce_rollouts", {"rows": rows, "n_steps": n_steps})
+                save()
             both["alone_over_combined"] = float(
                 np.sum([r["us_per_tick"] for r in alone]) / both["us_per_tick"]
             )
             both["alone_compile_s"] = float(np.sum([r["compile_s"] for r in alone]))
-    return {"rows": rows, "n_steps": n_steps}
+    out = {"rows": rows, "n_steps": n_steps}
+    return {**out, "protocol_card_s": card} if separate and gpu else out

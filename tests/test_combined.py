@@ -15,10 +15,11 @@ from maic_jax.reproduce import run
 from maic_jax.reproduce.draws import DrawRanges
 
 #: (controllers, experiments): IC has no belief (no readout), MAIC-GP has the end-effector
-#: sense and reports mu_q and ee; the inertial group passes a model per arm (the bottle)
+#: sense and reports mu_q and ee, MAIC-VAE's ablation reads the MVAE and logs its latent; the
+#: inertial group passes a model per arm (the bottle)
 CASES = {
     "vanilla": (("ic", "maic-gp"), ("vanilla", "noisy")),
-    "inertial": (("ic", "aic"), ("inertial",)),
+    "inertial": (("ic", "maic-vae-ablated"), ("inertial",)),
 }
 
 
@@ -57,7 +58,8 @@ def test_side_by_side_equals_each_alone(alone_and_side_by_side):
 
 def test_combine_refuses_slow_or_camera_controllers():
     assert combined.can_combine(registry.get("aic"))
-    for name in ("mpc", "maic-vae", "maic-vae-ablated"):
+    assert combined.can_combine(registry.get("maic-vae-ablated"))  # no camera, one rate
+    for name in ("mpc", "maic-vae"):
         assert not combined.can_combine(registry.get(name))
         with pytest.raises(ValueError, match=name):
             combined.combine([registry.get("aic"), registry.get(name)])
@@ -106,3 +108,16 @@ def test_plan_jobs_combines_only_what_can_share_a_rollout():
         (["mpc"], ["mpc"], ["inertial"]),
     ]
     assert len(plan(False)) == 7 and all(len(cs) == 1 for cs, _, _ in plan(False))
+
+
+def test_gpu_configuration_names_the_combined_controllers(monkeypatch):
+    """On an accelerator the cells' rounding depends on which controllers share a rollout,
+    so a run's configuration (its hash) names them; the CPU's configuration has neither."""
+    kw = dict(n_arms=2, seed=0, quick=True, duration_s=None, ranges=DrawRanges())
+    assert "combined" not in run.run_config(**kw) and "combine" not in run.run_config(**kw)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    on, off = run.run_config(**kw, combine=True), run.run_config(**kw, combine=False)
+    assert "combined" not in off and off["combine"] is False
+    assert "maic-vae-ablated" in on["combined"] and "aic" in on["combined"]
+    assert not {"maic-vae", "mpc"} & set(on["combined"])
+    assert run.config_hash(on) != run.config_hash(off)

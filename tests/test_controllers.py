@@ -24,7 +24,7 @@ EXPECTED = {
     "maic-gp": (("ee",), 0, True),
     "maic-gp-ablated": (("ee",), 0, True),
     "maic-vae": (("image",), maic_vae.SLOW_EVERY, False),
-    "maic-vae-ablated": ((), maic_vae.SLOW_EVERY, False),
+    "maic-vae-ablated": ((), 0, False),
     "mpc": ((), mpc.SLOW_EVERY, False),
     "aic-learned": ((), 0, True),
     "uaic-learned": ((), 0, True),
@@ -105,7 +105,9 @@ def test_ablations_are_presets():
     assert maic_gp.PRESETS["ablated"] == {**maic_gp.PRESETS["maic-code"], "use_ee": 0.0}
     vae = maic_vae.controller(preset="ablated")
     assert vae.name == "maic-vae-ablated" and vae.senses == ()
-    assert vae.slow_step is maic_vae.slow_step
+    # no frame, so no slow step: one rate, like the other controllers without a camera
+    assert vae.slow_step is None and vae.slow_every == 0
+    assert maic_vae.controller().slow_step is maic_vae.slow_step
 
 
 def test_register_takes_a_factory(monkeypatch):

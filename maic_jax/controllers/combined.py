@@ -24,8 +24,9 @@ controller, zeros where its controller has no such key: an arm's error sums of a
 controller does not report (:data:`maic_jax.rollout.READOUT_ERRORS`) must be dropped by the
 caller (:func:`readout_keys` says which keys a controller has).
 
-Controllers with a slow step or the camera (``slow_every > 0``) are not combined: their
-slow updates run on their own period, and a camera would render for every arm.
+Controllers with a slow step or the camera (``slow_every > 0``: MAIC-VAE, the MPC) are not
+combined: their slow updates run on their own period, and a camera would render for every
+arm. MAIC-VAE's ablation has neither and is combined.
 """
 
 from __future__ import annotations

@@ -41,7 +41,8 @@ drive to its own joint-space flow: the proprioceptive loop never waits for visio
 Presets (:data:`PRESETS`, :func:`controller`): ``"paper"`` (default, :func:`make_params`'s
 values) and ``"ablated"`` (``ablated_params``, registered as ``maic-vae-ablated``):
 ``use_image = 0`` removes the image and goal-image terms, and the Controller has no
-camera sense (the slow step then skips the decoder); everything else is equal.
+camera sense and no slow step (without a frame it would change nothing); everything
+else is equal.
 
 No ``free_energy_model``: the belief is a latent plus joint-space higher orders, not one
 ``state.mu`` array, and the image terms are evaluated at the camera rate only.
@@ -608,8 +609,12 @@ def readout(params: Params, state: State, obs: Obs) -> dict:
 _TEMPLATE = Controller("maic-vae", default_params, init, step, readout, SENSES, validate_params)
 _TEMPLATE = _TEMPLATE._replace(slow_every=SLOW_EVERY, slow_step=slow_step)
 _FACTORY = PresetFactory(_TEMPLATE, PRESETS, Params._fields, preset_params, DEFAULT_PRESET)
-# the ablation has no camera sense: it needs no images
-_FACTORY.add_variant("ablated", ablated_params, name="maic-vae-ablated", senses=())
+# The ablation has no camera sense: it needs no images, and without a frame the slow step
+# is the identity, so it has none and runs at one rate (it can then share a rollout with the
+# other one-rate controllers, maic_jax.controllers.combined).
+_FACTORY.add_variant(
+    "ablated", ablated_params, name="maic-vae-ablated", senses=(), slow_every=0, slow_step=None
+)
 
 
 def controller(preset: str = DEFAULT_PRESET, **overrides: Any) -> Controller:

@@ -184,6 +184,13 @@ def run_config(
         extra["bottle_solver"] = [scen.BOTTLE_SOLVER_ITERATIONS, scen.BOTTLE_SOLVER_LS_ITERATIONS]
         extra["autotune"] = autotune
         extra["combine"] = bool(combine)
+        if combine:  # which controllers share a rollout sets their cells' rounding too
+            from maic_jax import controllers as registry
+            from maic_jax.controllers import combined
+
+            extra["combined"] = [
+                n for n in DEFAULT_CONTROLLERS if combined.can_combine(registry.get(n))
+            ]
     return {
         **extra,
         "format": FORMAT,
@@ -945,15 +952,17 @@ def device_description() -> str:
 
 def default_workers() -> int:
     """Rollouts at once by default: 2 on the CPU (each compiled program already uses the
-    cores), 8 on an accelerator, where a few hundred arms leave one program's kernels too
-    small to fill the card and the host's cores compile the next programs meanwhile.
+    cores), 4 on an accelerator. There the programs' runs take turns on the card, so more
+    at once only hide compiles behind runs, while with 8 at once the concurrent tracing and
+    compiles slowed each compile about 16-fold (319 s against 19.8 s alone on an H100,
+    ``docs/performance.md``). 4 is not yet timed against other counts.
 
     Returns:
         The number of worker threads.
     """
     import jax
 
-    return 2 if jax.default_backend() == "cpu" else 8
+    return 2 if jax.default_backend() == "cpu" else 4
 
 
 def reproduce(
@@ -1332,7 +1341,7 @@ def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--no-cache", action="store_true", help="no persistent compilation cache")
     p.add_argument(
         "--workers", type=_int, default=None,
-        help="rollouts built, compiled and run at once (threads; default 2 on the CPU, 8 on "
+        help="rollouts built, compiled and run at once (threads; default 2 on the CPU, 4 on "
         "a GPU); the numbers do not depend on it",
     )  # fmt: skip
     p.add_argument(
