@@ -31,15 +31,17 @@ def alone_and_side_by_side(request):
     scs = [scen.get(e) for e in experiments]
     kw = dict(n_arms=2, seed=0, duration_s=0.2, ranges=DrawRanges())
     both = run.run_group(ctrls, params, scs, **kw)
-    alone = {}
-    for c, p in zip(ctrls, params, strict=True):
-        alone.update(run.run_group([c], [p], scs, **kw))
+    # the last controller alone: its arms are the batch's last block, so a slice out of
+    # place (controller-major, then experiment-major) shows there; the first block's
+    # offset is 0 (one compile less each case)
+    alone = run.run_group(ctrls[-1:], params[-1:], scs, **kw)
     return names, experiments, alone, both
 
 
-def test_side_by_side_equals_each_alone(alone_and_side_by_side):
+def test_side_by_side_equals_alone(alone_and_side_by_side):
     names, experiments, alone, both = alone_and_side_by_side
-    assert set(both) == set(alone) == {(c, e) for c in names for e in experiments}
+    assert set(both) == {(c, e) for c in names for e in experiments}
+    assert set(alone) == {(names[-1], e) for e in experiments}
     for key, a in alone.items():
         b = both[key]
         assert set(b.arms) == set(a.arms), key
