@@ -123,3 +123,24 @@ def test_gpu_configuration_names_the_combined_controllers(monkeypatch):
     assert "maic-vae-ablated" in on["combined"] and "aic" in on["combined"]
     assert not {"maic-vae", "mpc"} & set(on["combined"])
     assert run.config_hash(on) != run.config_hash(off)
+
+
+def test_a_cell_is_resumed_only_from_the_rollout_it_would_run_in():
+    """Side by side, which controllers share a rollout sets a cell's float32 rounding: a
+    cell made alone, or among other controllers, is made again; a cell file older than the
+    ``rollout`` field is kept."""
+
+    def cell(c, e, rollout):
+        return run.Cell(c, e, {}, {}, {}, (e,), {}, rollout)
+
+    params = {c: c for c in ("ic", "aic", "mpc")}
+    done = {
+        ("ic", "vanilla"): cell("ic", "vanilla", ("ic", "aic")),
+        ("aic", "vanilla"): cell("aic", "vanilla", ("aic",)),  # alone: another rollout
+        ("ic", "inertial"): cell("ic", "inertial", ()),  # predates the field
+        ("mpc", "vanilla"): cell("mpc", "vanilla", ("mpc",)),
+    }
+    kept = run.resumable(done, ["vanilla", "inertial"], quick=True, params=params, combine=True)
+    assert sorted(kept) == [("ic", "inertial"), ("ic", "vanilla"), ("mpc", "vanilla")]
+    alone = run.resumable(done, ["vanilla", "inertial"], quick=True, params=params, combine=False)
+    assert sorted(alone) == [("aic", "vanilla"), ("ic", "inertial"), ("mpc", "vanilla")]

@@ -121,7 +121,7 @@ def combine(controllers: Sequence[Controller]) -> Controller:
         :func:`combined_params`'s, batched with ``in_axes`` :data:`PARAMS_IN_AXES`.
 
     Raises:
-        ValueError: fewer than one controller, or one that cannot be combined.
+        ValueError: no controller, or one that cannot be combined.
     """
     controllers = tuple(controllers)
     if not controllers:

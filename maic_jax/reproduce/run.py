@@ -20,7 +20,9 @@ Resume: each finished cell is written to ``OUT/cells/<controller>__<experiment>.
 run's configuration (:func:`run_config`: protocol, arms, seed, draw ranges, the scenarios'
 definitions, precision, backend and versions; not the lists of controllers and
 experiments, so a run can be extended). A rerun skips the cells already written with the
-same hash; a different configuration in the same folder is an error unless ``fresh``.
+same hash and made among the controllers they would share a rollout with now
+(:func:`resumable`); a different configuration in the same folder is an error unless
+``fresh``.
 Files are written atomically (a temporary file, then ``os.replace``).
 
 The statistics, rankings, verdicts and files are :mod:`maic_jax.reproduce.report`'s.
@@ -843,6 +845,41 @@ def plan_jobs(
     return jobs
 
 
+def resumable(
+    done: Mapping[tuple[str, str], Cell],
+    experiments: Sequence[str],
+    *,
+    quick: bool,
+    params: Mapping[str, object],
+    combine: bool,
+) -> dict[tuple[str, str], Cell]:
+    """The cells of ``done`` made among the controllers this run makes them with.
+
+    Side by side, a cell's float32 rounding depends on which controllers shared its rollout,
+    so a cell from another set (a run of other ``--controllers``, or with ``combine`` set
+    otherwise) is made again. The plan is :func:`plan_jobs` of every cell of the run, none
+    done; a cell file that predates :attr:`Cell.rollout` (empty) is kept.
+
+    Args:
+        done: (controller, experiment) -> the cell found in the folder.
+        experiments: the run's experiments.
+        quick: the short protocol.
+        params: controller name -> its params, for every controller of the run.
+        combine: run combinable controllers side by side.
+
+    Returns:
+        The cells of ``done`` to keep.
+    """
+    every = [(c, e) for c in params for e in experiments]
+    planned = {
+        (c.name, sc.name): tuple(x.name for x in ctrls)
+        for ctrls, _, group in plan_jobs(every, quick=quick, params=params, combine=combine)
+        for c in ctrls
+        for sc in group
+    }
+    return {k: cell for k, cell in done.items() if cell.rollout in ((), planned[k])}
+
+
 def _run_cells(
     pending: Sequence[tuple[str, str]],
     *,
@@ -1053,6 +1090,7 @@ def reproduce(
     params = {c: controller_params(c) for c in controllers}  # each built (and loaded) once
     fingerprints = {c: params_fingerprint(p) for c, p in params.items()}
     done = _load_cells(out, controllers, scenarios, hash_, fingerprints)
+    done = resumable(done, scenarios, quick=quick, params=params, combine=combine)
     resumed = sorted(f"{c}/{e}" for c, e in done)
     pending = [(c, e) for c in controllers for e in scenarios if (c, e) not in done]
     if progress and done:
