@@ -38,10 +38,14 @@
 #                  next call (carry runs/lp-gpu); OUT/learned_precisions.tgz holds the folder
 #                  and the page; copy the printed preset values into the three controllers'
 #                  "learned" presets
-#   reproduce_rollouts  the reproduction's controllers without a slow step (the MVAE of
-#                  MAIC-VAE's ablation: checkpoints/mvae-full), each rollout alone against
-#                  all of them side by side in one program, compile and per-tick run with
-#                  nothing else running, 256 arms per cell (reproduce_rollouts-gpu.json)
+#   reproduce_rollouts  the reproduction's controllers without the camera (the MVAE of
+#                  MAIC-VAE's ablation: checkpoints/mvae-full) side by side in one program,
+#                  and MAIC-VAE alone, per group (their sum: protocol_card_s), then each of
+#                  the others alone, compile and per-tick run with nothing else running, 256
+#                  arms per cell (reproduce_rollouts-gpu.json)
+#   vae_batched    bench.vae with the full MVAE (checkpoints/mvae-full) and its figures at the
+#                  reproduction's MAIC-VAE batches (256, 1,024 arms): the camera, the 1 kHz
+#                  step, the camera-rate update in float32 and in TF32 (vae_full_batched-gpu.json)
 #   reproduce      `maic reproduce --arms 256` with the full MVAE (checkpoints/mvae-full) into
 #                  runs/repro-gpu256 and docs/, time-boxed; a rerun resumes by cell (carry
 #                  runs/repro-gpu256); OUT/reproduce.tgz holds the folder and the docs, and
@@ -88,7 +92,7 @@ while [ $# -gt 0 ]; do
   esac
 done
 case $part in
-  latency|mvae_train)
+  latency|mvae_train|vae_batched)
     if [ ${#flags[@]} -gt 0 ]; then echo "gpu_suite: $part takes no bench flags" >&2; exit 2; fi ;;
   plant|closed_loop|aic_ratio|memory_limit|arm_chunks|compile|loop_overhead|sweeps|gain_search) ;;
   inertial_solver|reproduce|reproduce_rollouts|xla_flags|mpaif|learned_precisions) ;;
@@ -177,6 +181,11 @@ reproduce_rollouts)
   run "${box:-540}" reproduce_rollouts "${flags[@]}"
   ;;
 mpaif) run "${box:-150}" mpaif "${flags[@]}" ;;
+vae_batched)
+  echo "== vae --no-rollouts --batches=256,1024 ($(date +%T))"
+  timeout "${box:-200}" python3 -m bench.vae --no-rollouts --checkpoint=checkpoints/mvae-full \
+    --batches=256,1024 > "$r/vae_full_batched-gpu.json"
+  ;;
 learned_precisions)
   echo "== learned precisions ($(date +%T))"
   python3 sweeps/learn_precisions.py --size gpu --docs docs --out runs/lp-gpu \

@@ -166,6 +166,16 @@ def _rows_vae(res):
         ("camera + update + step us", "tick_with_vision_us"),
     )
     yield {"latent": res.get("latent"), **{label: res.get(k) for label, k in keys}}
+    for arms, b in res.get("batched", {}).items():  # bench.vae --batches=...
+        yield {
+            "latent": res.get("latent"),
+            "arms": int(arms),
+            "camera ms": b.get("camera_ms"),
+            "1 kHz step ms": b.get("fast_step_ms"),
+            "visual update ms": b.get("slow_step_ms"),
+            "visual update, TF32 ms": b.get("slow_step_tf32_ms"),
+            "TF32 drive rel. diff (max)": b.get("tf32_drive_rel_err"),
+        }
 
 
 def _rows_mpc(res):

@@ -1,4 +1,4 @@
-"""The reproduction's rollouts one at a time: the controllers without a slow step, each alone
+"""The reproduction's rollouts one at a time: the controllers without the camera, each alone
 against all of them side by side in one program (:mod:`maic_jax.controllers.combined`), per
 group of experiments, at ``--batches`` arms per cell.
 
@@ -11,8 +11,9 @@ baseline of the same run: ``alone_over_combined`` is the summed per-tick time of
 controllers alone over the combined one's, the card's (or the cores') work that running
 side by side saves.
 
-Right after each group's combined row come the reproduction's controllers that never
-combine (MAIC-VAE, the MPC: a slow step of their own), alone (``separate`` rows), and
+Right after each group's combined row comes the reproduction's controller that never
+combines (MAIC-VAE: the camera), alone (a ``separate`` row); these come
+for every group before any controller is timed alone for the comparison, and
 ``protocol_card_s`` adds up, per group of each ``--batches`` size, the combined row's and
 the separate rows' time a tick over the full protocol's ticks (80 s of 1 ms ticks): on an
 accelerator (where ``maic reproduce`` combines) the card time of a whole run at that size,
@@ -42,7 +43,7 @@ from maic_jax.reproduce.draws import DrawRanges
 DEFAULT_CONTROLLERS = tuple(
     n for n in repro.DEFAULT_CONTROLLERS if combined.can_combine(registry.get(n))
 )
-#: and those that run alone (a slow step or the camera)
+#: and those that run alone (the camera)
 SEPARATE_CONTROLLERS = tuple(n for n in repro.DEFAULT_CONTROLLERS if n not in DEFAULT_CONTROLLERS)
 
 
@@ -91,11 +92,15 @@ def run(quick: bool = False, controllers=None, batches=None, steps: int | None =
         extra = {"protocol_card_s": card} if separate and gpu else {}
         save_partial("reproduce_rollouts", {"rows": rows, "n_steps": n_steps, **extra})
 
+    # First every group's combined and separate rows, which make `protocol_card_s`, so that
+    # a run stopped by its time box still has the whole floor; then the comparison alone.
     for n in arms:
+        combined_rows = []
         for group in groups[:1] if quick else groups:
             dt = scen.build_plant(group[0]).dt  # the group's control period
             both = _one(names, group, n, n_steps, dt)
             rows.append(both)
+            combined_rows.append((group, dt, both))
             save()
             tick_us = both["us_per_tick"]
             for name in separate:
@@ -106,6 +111,7 @@ def run(quick: bool = False, controllers=None, batches=None, steps: int | None =
                 ticks = rollout.timing(group[0], dt).n_steps
                 card[str(n)] = card.get(str(n), 0.0) + 1e-6 * tick_us * ticks
                 save()
+        for group, dt, both in combined_rows:
             alone = []
             for name in names:
                 alone.append(_one([name], group, n, n_steps, dt))
@@ -115,5 +121,6 @@ def run(quick: bool = False, controllers=None, batches=None, steps: int | None =
                 np.sum([r["us_per_tick"] for r in alone]) / both["us_per_tick"]
             )
             both["alone_compile_s"] = float(np.sum([r["compile_s"] for r in alone]))
+            save()
     out = {"rows": rows, "n_steps": n_steps}
     return {**out, "protocol_card_s": card} if separate and gpu else out

@@ -17,6 +17,15 @@ Figures (median of warm, jitted calls, one arm):
 - ``rollout_arm_steps_per_s`` at each batch size: closed loop (plant + controller +
   in-loop camera every SLOW_EVERY ticks) on the vanilla goals.
 
+- ``batched`` (``--batches=B,..``), per batch of B arms (the reproduction runs 1,024 arms of
+  MAIC-VAE for its four-experiment group, 256 for the inertial one): ``camera_ms`` (B frames),
+  ``fast_step_ms``, ``slow_step_ms`` (float32 products: the precision policy's
+  ``"highest"``), ``slow_step_tf32_ms`` (the same update traced under TF32 products, inputs
+  rounded to a 10-bit mantissa on NVIDIA cards) and ``tf32_drive_rel_err``, the largest
+  relative difference of an arm's visual drive (the update's output) between the two; with
+  ``slow_every`` these say how a rollout tick's time splits between the camera, the
+  decoder's VJP and the 1 kHz step, and what TF32 would change.
+
 Baseline in the same run: the ablated controller (no image sense) in the same rollout.
 ``run(checkpoint=...)`` uses a given MVAE checkpoint (default: the controller's).
 """
@@ -66,11 +75,40 @@ def _mjx_ray_camera(mj_model, size: int):
     return frame
 
 
+def _batched(params: mv.Params, cam, q, goal: Goal, b: int, n: int) -> dict:
+    """The camera, the 1 kHz step and the camera-rate update over ``b`` arms (module doc)."""
+    dtype = q.dtype
+    qs = q + 0.05 * jax.random.normal(jax.random.PRNGKey(1), (b, 7), dtype)
+    frames = jax.jit(jax.vmap(cam))
+    obs = Obs(q=qs, dq=jnp.zeros_like(qs), image=frames(qs).astype(dtype))
+    states = jax.jit(jax.vmap(mv.init, in_axes=(None, 0)))(params, obs)
+    axes = (None, 0, 0, None)
+
+    def ms(f, *args):
+        return float(np.median(call_times(lambda: f(*args), n=n).seconds) * 1e3)
+
+    row = {"camera_ms": ms(frames, qs)}
+    row["fast_step_ms"] = ms(jax.jit(jax.vmap(mv.step, in_axes=axes)), params, states, obs, goal)
+    slow = jax.jit(jax.vmap(mv.slow_step, in_axes=axes))
+    row["slow_step_ms"] = ms(slow, params, states, obs, goal)
+    hi = slow(params, states, obs, goal).drive
+    # traced and called inside the context: the precision is part of the trace
+    with jax.default_matmul_precision("tensorfloat32"):
+        slow_tf32 = jax.jit(jax.vmap(mv.slow_step, in_axes=axes))
+        row["slow_step_tf32_ms"] = ms(slow_tf32, params, states, obs, goal)
+        tf = slow_tf32(params, states, obs, goal).drive
+    err = jnp.linalg.norm(tf - hi, axis=-1) / jnp.maximum(jnp.linalg.norm(hi, axis=-1), 1e-30)
+    row["tf32_drive_rel_err"] = float(jnp.max(err))
+    row["tf32_drive_rel_err_median"] = float(jnp.median(err))
+    return row
+
+
 def run(
     quick: bool = False,
     checkpoint: str | None = None,
     rollouts: bool = True,
     command: str = "python -m bench --only vae",
+    batches: tuple[int, ...] = (),
 ) -> dict:
     precision.configure()
     dtype = precision.float_dtype()
@@ -127,6 +165,9 @@ def run(
 
     out["tick_with_vision_us"] = _median_us(jax.jit(full_tick), params, state, obs, goal, n=n)
     save_partial("vae", out)
+    for b in batches:
+        out.setdefault("batched", {})[str(b)] = _batched(params, cam, q, goal, b, max(5, n // 10))
+        save_partial("vae", out)
 
     if not rollouts:
         return out
@@ -170,6 +211,14 @@ if __name__ == "__main__":
                 rollouts="--no-rollouts" not in sys.argv,
                 checkpoint=next(
                     (a.split("=", 1)[1] for a in sys.argv if a.startswith("--checkpoint=")), None
+                ),
+                batches=next(
+                    (
+                        tuple(int(x) for x in a.split("=", 1)[1].split(","))
+                        for a in sys.argv
+                        if a.startswith("--batches=")
+                    ),
+                    (),
                 ),
             ),
             indent=1,

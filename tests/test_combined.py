@@ -9,17 +9,20 @@ import numpy as np
 import pytest
 
 from maic_jax import controllers as registry
+from maic_jax import kinematics
 from maic_jax import scenarios as scen
 from maic_jax.controllers import combined
 from maic_jax.reproduce import run
 from maic_jax.reproduce.draws import DrawRanges
+from maic_jax.types import Goal, Obs
 
-#: (controllers, experiments): IC has no belief (no readout), MAIC-GP has the end-effector
-#: sense and reports mu_q and ee, MAIC-VAE's ablation reads the MVAE and logs its latent; the
-#: inertial group passes a model per arm (the bottle)
+#: (controllers, experiments): IC and the MPC have no belief (no readout), the MPC has a slow
+#: step (its plan, every 100 ticks), AIC reports its belief; the inertial group passes a
+#: model per arm (the bottle). The end-effector sense and a readout of several keys (MAIC-GP)
+#: are in test_with_counts_each_controller_steps_on_its_own_arms.
 CASES = {
-    "vanilla": (("ic", "maic-gp"), ("vanilla", "noisy")),
-    "inertial": (("ic", "maic-vae-ablated"), ("inertial",)),
+    "vanilla": (("ic", "mpc"), ("vanilla", "noisy")),
+    "inertial": (("ic", "aic"), ("inertial",)),
 }
 
 
@@ -52,25 +55,80 @@ def test_side_by_side_equals_alone(alone_and_side_by_side):
         for name, x in a.draws.items():
             np.testing.assert_array_equal(b.draws[name], x)
         assert b.rollout == names and a.rollout == (key[0],)
-    # IC reports no belief: its perception error stays unmeasured, as alone
+    # IC and the MPC report no belief: their perception error stays unmeasured, as alone
     e = experiments[0]
-    assert np.isnan(both[("ic", e)].arms["perception_rmse_full"]).all()
-    assert np.isfinite(both[(names[1], e)].arms["perception_rmse_full"]).all()
+    for name in names:
+        measured = np.isfinite(both[(name, e)].arms["perception_rmse_full"])
+        assert not measured.any() if name in ("ic", "mpc") else measured.all(), name
 
 
-def test_combine_refuses_slow_or_camera_controllers():
+def test_combine_refuses_the_camera_and_mixed_slow_periods():
     assert combined.can_combine(registry.get("aic"))
     assert combined.can_combine(registry.get("maic-vae-ablated"))  # no camera, one rate
-    for name in ("mpc", "maic-vae"):
-        assert not combined.can_combine(registry.get(name))
-        with pytest.raises(ValueError, match=name):
-            combined.combine([registry.get("aic"), registry.get(name)])
+    assert combined.can_combine(registry.get("mpc"))  # a slow step, no camera
+    assert not combined.can_combine(registry.get("maic-vae"))
+    with pytest.raises(ValueError, match="maic-vae"):
+        combined.combine([registry.get("aic"), registry.get("maic-vae")])
+    mpc, mpaif = registry.get("mpc"), registry.get("mpaif")
+    assert mpc.slow_every != mpaif.slow_every
+    with pytest.raises(ValueError, match="periods"):
+        combined.combine([mpc, mpaif])
+    both = combined.combine([registry.get("aic"), mpc])
+    assert both.slow_every == mpc.slow_every and both.slow_step is not None
     pair = [registry.get("aic"), registry.get("ic")]
+    assert combined.combine(pair).slow_step is None and combined.combine(pair).slow_every == 0
     assert combined.combine(pair) is combined.combine(pair)  # compiled runners are reused
     index, sub = combined.combined_params([c.default_params() for c in pair], [3, 1])
     assert index.tolist() == [0, 0, 0, 1] and len(sub) == 2
     with pytest.raises(ValueError, match="counts"):
         combined.combined_params([c.default_params() for c in pair], [1, 2, 3])
+
+
+def test_with_counts_each_controller_steps_on_its_own_arms():
+    """With the arms' layout (counts), under a vmap of their number each controller computes
+    on its own arms only: the same torques and readouts as every controller on every arm,
+    and the states it keeps for the arms it does not drive are left as they were."""
+    ctrls = [registry.get("aic"), registry.get("maic-gp")]
+    params = [c.default_params() for c in ctrls]
+    counts = [2, 3]
+    every, sliced = combined.combine(ctrls), combined.combine(ctrls, counts)
+    assert sliced is not every and sliced is combined.combine(ctrls, counts)
+    p = combined.combined_params(params, counts)
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(rng.normal(0.0, 0.3, (5, 7)))
+    dq = jnp.asarray(rng.normal(0.0, 0.1, (5, 7)))
+    obs = Obs(q=q, dq=dq, ee=jax.vmap(kinematics.flange_position)(q))
+    goal = Goal(q=jnp.zeros(7), ee=kinematics.flange_position(jnp.zeros(7)))
+    axes = (combined.PARAMS_IN_AXES, 0, 0, None)
+    out = {}
+    for name, c in (("every", every), ("sliced", sliced)):
+        s0 = jax.vmap(c.init, in_axes=(combined.PARAMS_IN_AXES, 0))(p, obs)
+        s1, tau = jax.jit(jax.vmap(c.step, in_axes=axes))(p, s0, obs, goal)
+        ro = jax.vmap(c.readout, in_axes=(combined.PARAMS_IN_AXES, 0, 0))(p, s1, obs)
+        out[name] = (s0, s1, tau, ro)
+    (_, e1, e_tau, e_ro), (s0, s1, tau, ro) = out["every"], out["sliced"]
+    np.testing.assert_allclose(tau, e_tau, rtol=1e-12, atol=1e-12)
+    assert set(ro) == set(e_ro)
+    for key in ro:
+        np.testing.assert_allclose(ro[key], e_ro[key], rtol=1e-12, atol=1e-12)
+    own = [slice(0, 2), slice(2, 5)]
+    other = [slice(2, 5), slice(0, 2)]
+    for k in range(2):
+        for a, b, e in zip(
+            jax.tree.leaves(s0[k]), jax.tree.leaves(s1[k]), jax.tree.leaves(e1[k]), strict=True
+        ):
+            np.testing.assert_allclose(b[own[k]], e[own[k]], rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(b[other[k]], a[other[k]])  # not stepped
+    # MAIC-GP's belief moved on arms it does not drive when every controller steps everywhere
+    mu = lambda st: jax.tree.leaves(st[1])[0]  # noqa: E731
+    assert not np.array_equal(mu(e1)[0:2], mu(out["every"][0])[0:2])
+    # a vmap of another size (an arm chunk) falls back to every controller on every arm
+    half = jax.tree.map(lambda x: x[:4], (p[0], s0, obs))
+    sub = (half[0], p[1])
+    t4 = jax.vmap(sliced.step, in_axes=axes)(sub, half[1], half[2], goal)[1]
+    np.testing.assert_allclose(t4, e_tau[:4], rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="counts"):
+        combined.combine(ctrls, [0, 1])
 
 
 def test_compiler_options_by_policy(monkeypatch):
@@ -95,7 +153,7 @@ def test_compile_once_compiles_a_program_once():
 
 
 def test_plan_jobs_combines_only_what_can_share_a_rollout():
-    pending = [(c, e) for c in ("aic", "mpc", "ic") for e in ("vanilla", "inertial", "noisy")]
+    pending = [(c, e) for c in ("aic", "maic-vae", "ic") for e in ("vanilla", "inertial", "noisy")]
     pending.append(("uaic", "inertial"))  # another group of pending experiments
     params = {c: c for c, _ in pending}
 
@@ -106,8 +164,8 @@ def test_plan_jobs_combines_only_what_can_share_a_rollout():
     assert plan(True) == [
         (["aic", "ic"], ["aic", "ic"], ["vanilla", "noisy"]),
         (["aic", "ic", "uaic"], ["aic", "ic", "uaic"], ["inertial"]),
-        (["mpc"], ["mpc"], ["vanilla", "noisy"]),
-        (["mpc"], ["mpc"], ["inertial"]),
+        (["maic-vae"], ["maic-vae"], ["vanilla", "noisy"]),
+        (["maic-vae"], ["maic-vae"], ["inertial"]),
     ]
     assert len(plan(False)) == 7 and all(len(cs) == 1 for cs, _, _ in plan(False))
 
@@ -121,7 +179,7 @@ def test_gpu_configuration_names_the_combined_controllers(monkeypatch):
     on, off = run.run_config(**kw, combine=True), run.run_config(**kw, combine=False)
     assert "combined" not in off and off["combine"] is False
     assert "maic-vae-ablated" in on["combined"] and "aic" in on["combined"]
-    assert not {"maic-vae", "mpc"} & set(on["combined"])
+    assert "mpc" in on["combined"] and "maic-vae" not in on["combined"]
     assert run.config_hash(on) != run.config_hash(off)
 
 
@@ -133,14 +191,14 @@ def test_a_cell_is_resumed_only_from_the_rollout_it_would_run_in():
     def cell(c, e, rollout):
         return run.Cell(c, e, {}, {}, {}, (e,), {}, rollout)
 
-    params = {c: c for c in ("ic", "aic", "mpc")}
+    params = {c: c for c in ("ic", "aic", "maic-vae")}
     done = {
         ("ic", "vanilla"): cell("ic", "vanilla", ("ic", "aic")),
         ("aic", "vanilla"): cell("aic", "vanilla", ("aic",)),  # alone: another rollout
         ("ic", "inertial"): cell("ic", "inertial", ()),  # predates the field
-        ("mpc", "vanilla"): cell("mpc", "vanilla", ("mpc",)),
+        ("maic-vae", "vanilla"): cell("maic-vae", "vanilla", ("maic-vae",)),
     }
     kept = run.resumable(done, ["vanilla", "inertial"], quick=True, params=params, combine=True)
-    assert sorted(kept) == [("ic", "inertial"), ("ic", "vanilla"), ("mpc", "vanilla")]
+    assert sorted(kept) == [("ic", "inertial"), ("ic", "vanilla"), ("maic-vae", "vanilla")]
     alone = run.resumable(done, ["vanilla", "inertial"], quick=True, params=params, combine=False)
-    assert sorted(alone) == [("aic", "vanilla"), ("ic", "inertial"), ("mpc", "vanilla")]
+    assert sorted(alone) == [("aic", "vanilla"), ("ic", "inertial"), ("maic-vae", "vanilla")]

@@ -11,9 +11,10 @@ one compiled rollout per controller (all but ``inertial``, whose bottle adds deg
 freedom), their cells' arms side by side; ``inertial`` passes its per-arm model (the drawn
 bottle) as a batched argument, the others the plant's model as
 :func:`maic_jax.rollout.model_arg` chooses for the backend. On an accelerator the
-controllers without a slow step also share one rollout per group of experiments
-(:mod:`maic_jax.controllers.combined`, ``combine``): a tick there costs its kernel launches,
-most of them the plant's, which the combined controllers then launch once.
+controllers without the camera (all but MAIC-VAE) also share one rollout per group of
+experiments (:mod:`maic_jax.controllers.combined`, ``combine``), each controller computing
+on its own arms: a tick there costs its kernel launches, most of them the plant's, which
+the combined controllers then launch once.
 
 Resume: each finished cell is written to ``OUT/cells/<controller>__<experiment>.json``
 (per-arm metrics, drawn values, the error curve's quartiles over arms) with the hash of the
@@ -35,6 +36,7 @@ one folder layout and one notion of "the same run".
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -652,8 +654,9 @@ def lower_group(
     if len(controllers) == 1:
         controller, run_params, params_axes = controllers[0], params[0], None
     else:
-        controller = combined.combine(controllers)
-        run_params = combined.combined_params(params, [len(scs) * n_arms])
+        counts = [len(scs) * n_arms]  # controller-major blocks, as `per_arm` lays them out
+        controller = combined.combine(controllers, counts)
+        run_params = combined.combined_params(params, counts)
         params_axes = combined.PARAMS_IN_AXES
     n_ctrl = len(controllers)
     plant = scen.build_plant(scs[0])
@@ -702,6 +705,7 @@ def run_group(
     ranges: DrawRanges,
     autotune: str = "auto",
     compile_once: CompileOnce | None = None,
+    build_lock: threading.Lock | None = None,
 ) -> dict[tuple[str, str], Cell]:
     """Run the cells of some controllers on experiments of one plant structure, one batch.
 
@@ -722,6 +726,8 @@ def run_group(
         ranges: the draw ranges.
         autotune: the :data:`AUTOTUNE` policy (:func:`compiler_options`).
         compile_once: shares compiled programs with other groups (None: compile here).
+        build_lock: held while drawing, tracing and lowering (None: no lock); see
+            :func:`_run_cells`.
 
     Returns:
         (controller, experiment) -> :class:`Cell`.
@@ -731,11 +737,13 @@ def run_group(
     from maic_jax import metrics, rollout
     from maic_jax.controllers import combined
 
-    t0 = time.perf_counter()
     controllers, params = list(controllers), list(params)
-    g = lower_group(
-        controllers, params, scs, n_arms=n_arms, seed=seed, duration_s=duration_s, ranges=ranges
-    )
+    with build_lock or contextlib.nullcontext():
+        t0 = time.perf_counter()  # the build's own time, not the wait for the lock
+        g = lower_group(
+            controllers, params, scs, n_arms=n_arms, seed=seed, duration_s=duration_s,
+            ranges=ranges,
+        )  # fmt: skip
     t1 = time.perf_counter()
     options = compiler_options(g.controller, autotune)
     compiled = (compile_once or CompileOnce())(g.lowered, options)
@@ -899,15 +907,22 @@ def _run_cells(
     ``params[name]``, each distinct program compiled once (:class:`CompileOnce`); with
     ``combine`` the controllers that can (:func:`~maic_jax.controllers.combined.can_combine`)
     run side by side, one job per group of experiments. ``on_cells`` gets each job's cells
-    (in the calling thread) as it finishes."""
+    (in the calling thread) as it finishes.
+
+    The jobs build (draw, trace, lower) one at a time, in the order they start: tracing holds
+    the GIL, so builds side by side only share it and all end late, while one at a time the
+    first job's build ends after its own time and its compile (which releases the GIL)
+    overlaps the next builds; the first rollout starts sooner, and the device (or the
+    cores) idle less at the start."""
     jobs = plan_jobs(pending, quick=quick, params=params, combine=combine)
     compile_once = CompileOnce()
+    build_lock = threading.Lock()
 
     def job(ctrls, ps, group):
         t0 = time.perf_counter()
         cells = run_group(
             ctrls, ps, group, n_arms=n_arms, seed=seed, duration_s=duration_s, ranges=ranges,
-            autotune=autotune, compile_once=compile_once,
+            autotune=autotune, compile_once=compile_once, build_lock=build_lock,
         )  # fmt: skip
         return cells, time.perf_counter() - t0
 
@@ -1045,8 +1060,9 @@ def reproduce(
             on a GPU it is part of the configuration, on the CPU it does nothing.
         combine: run the controllers that can side by side in one rollout per group of
             experiments (:func:`run_group`; None: on an accelerator, whose rollouts are bound
-            by the plant's kernel launches, not on the CPU, whose time goes with the
-            arithmetic of every controller on every arm).
+            by the plant's kernel launches; not on the CPU, whose default run's time
+            (``bench/results/reproduce_default-cpu.json``) is measured with each controller
+            alone).
         progress: called with a line per finished group.
         command: the command line shown in the report (default: this function's call).
 
@@ -1389,8 +1405,8 @@ def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument(
         "--combine", choices=("auto", "on", "off"), default="auto",
-        help="run the controllers without a slow step side by side, one rollout per group "
-        "of experiments (auto: on an accelerator, not on the CPU)",
+        help="run the controllers without the camera (all but maic-vae) side by side, one "
+        "rollout per group of experiments (auto: on an accelerator, not on the CPU)",
     )  # fmt: skip
     p.add_argument(
         "--fresh",
