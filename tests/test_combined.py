@@ -3,6 +3,9 @@ reproduction compiles its rollouts (compiler options, one compile per program)."
 
 from __future__ import annotations
 
+import threading
+import time
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -150,6 +153,26 @@ def test_compile_once_compiles_a_program_once():
     other = once(jax.jit(lambda v: v * 3).lower(x), {})
     assert again is first and other is not first
     assert np.allclose(first(x), 2 * x) and np.allclose(other(x), 3 * x)
+
+
+def test_in_turn_serves_its_callers_in_the_order_they_asked():
+    turn, entered, threads = run.InTurn(), [], []
+
+    def waiter(name):
+        with turn:
+            entered.append(name)
+
+    with turn:  # held while the others queue up, one after another
+        for name in "cab":
+            threads.append(threading.Thread(target=waiter, args=(name,)))
+            threads[-1].start()
+            deadline = time.monotonic() + 10  # until this one has asked
+            while turn._issued < len(threads) + 1 and time.monotonic() < deadline:
+                time.sleep(0.001)
+        assert entered == []
+    for t in threads:
+        t.join(timeout=10)
+    assert entered == ["c", "a", "b"]
 
 
 def test_plan_jobs_combines_only_what_can_share_a_rollout():

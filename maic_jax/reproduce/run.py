@@ -600,6 +600,28 @@ class CompileOnce:
         return fut.result()
 
 
+class InTurn:
+    """A lock its callers hold one at a time in the order they ask for it (first come, first
+    served; ``threading.Lock`` does not promise an order), as a context manager."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._issued = 0
+        self._serving = 0
+
+    def __enter__(self) -> InTurn:
+        with self._cond:
+            ticket = self._issued
+            self._issued += 1
+            self._cond.wait_for(lambda: self._serving == ticket)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with self._cond:
+            self._serving += 1
+            self._cond.notify_all()
+
+
 class GroupRollout(NamedTuple):
     """A lowered rollout of :func:`run_group` (what :func:`lower_group` makes).
 
@@ -705,7 +727,7 @@ def run_group(
     ranges: DrawRanges,
     autotune: str = "auto",
     compile_once: CompileOnce | None = None,
-    build_lock: threading.Lock | None = None,
+    build_lock: InTurn | None = None,
 ) -> dict[tuple[str, str], Cell]:
     """Run the cells of some controllers on experiments of one plant structure, one batch.
 
@@ -916,7 +938,7 @@ def _run_cells(
     cores) idle less at the start."""
     jobs = plan_jobs(pending, quick=quick, params=params, combine=combine)
     compile_once = CompileOnce()
-    build_lock = threading.Lock()
+    build_lock = InTurn()
 
     def job(ctrls, ps, group):
         t0 = time.perf_counter()
@@ -930,18 +952,25 @@ def _run_cells(
 
     on_cpu = jax.default_backend() == "cpu"
 
-    def cost(i):
-        """Longest first, so that no worker idles at the end: image controllers, then on the
-        CPU the bigger groups (time goes with arms), on an accelerator the bottle's groups
-        (time goes with the tick's latency, longest for its constraint solve)."""
+    def order(i):
+        """On the CPU longest first, so that no core idles at the end: the image controllers,
+        then the bigger groups (time goes with arms). On an accelerator the rollouts take
+        turns on the one device, so the end does not idle it but the start does, until the
+        first program is compiled: the rollouts without the camera first (compiled without
+        the autotuners: the six one-rate controllers side by side built and compiled in
+        53-58 s alone on an H100, MAIC-VAE's rollout in 87 s,
+        ``bench/results/reproduce_rollouts_every-gpu.json``), the bottle's group first among
+        them (the shorter build)."""
         ctrls, _, group = jobs[i]
         image = any("image" in c.senses for c in ctrls)
         bottle = any(sc.bottle is not None for sc in group)
-        return (not image, on_cpu or not bottle, -len(group) * len(ctrls), i)
+        if on_cpu:
+            return (not image, -len(group) * len(ctrls), i)
+        return (image, not bottle, i)
 
     pool = ThreadPoolExecutor(max_workers=max(1, workers))
     try:
-        futures = {pool.submit(job, *jobs[i]): i for i in sorted(range(len(jobs)), key=cost)}
+        futures = {pool.submit(job, *jobs[i]): i for i in sorted(range(len(jobs)), key=order)}
         for fut in as_completed(futures):
             cells, seconds = fut.result()
             on_cells(cells, seconds)
