@@ -88,9 +88,12 @@ def run(quick: bool = False, controllers=None, batches=None, steps: int | None =
     rows: list[dict] = []
     card: dict[str, float] = {}
 
-    def save():
+    def result() -> dict:
         extra = {"protocol_card_s": card} if separate and gpu else {}
-        save_partial("reproduce_rollouts", {"rows": rows, "n_steps": n_steps, **extra})
+        return {"rows": rows, "n_steps": n_steps, **extra}
+
+    def save():
+        save_partial("reproduce_rollouts", result())
 
     # First every group's combined and separate rows, which make `protocol_card_s`, so that
     # a run stopped by its time box still has the whole floor; then the comparison alone.
@@ -122,5 +125,4 @@ def run(quick: bool = False, controllers=None, batches=None, steps: int | None =
             )
             both["alone_compile_s"] = float(np.sum([r["compile_s"] for r in alone]))
             save()
-    out = {"rows": rows, "n_steps": n_steps}
-    return {**out, "protocol_card_s": card} if separate and gpu else out
+    return result()

@@ -97,11 +97,10 @@ def _own_arms(fn, args: tuple, flags: tuple, lo: int, n: int):
 def _updated(state, flags, part, lo: int, axis_size: int):
     """``state`` over every arm (shared leaves broadcast) with arms ``lo ..`` from ``part``."""
 
-    def put(x, b, y):
-        whole = x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
+    def put(whole, y):
         return jax.lax.dynamic_update_slice_in_dim(whole, y.astype(whole.dtype), lo, 0)
 
-    return jax.tree.map(put, state, flags, part)
+    return jax.tree.map(put, _batched(state, flags, axis_size), part)
 
 
 def _batched(tree, flags, axis_size: int):
@@ -116,11 +115,12 @@ def _all_batched(tree):
 
 
 def _slow_period(controllers: tuple[Controller, ...]) -> int:
-    periods = {c.slow_every for c in controllers if c.slow_every > 0 or c.slow_step is not None}
+    slow = [c for c in controllers if c.slow_every > 0 or c.slow_step is not None]
+    periods = {c.slow_every for c in slow}
     if len(periods) > 1:
-        names = [c.name for c in controllers if c.slow_every > 0 or c.slow_step is not None]
         raise ValueError(
-            f"cannot combine {', '.join(names)}: their slow steps have different periods "
+            f"cannot combine {', '.join(c.name for c in slow)}: their slow steps have "
+            "different periods "
             f"({sorted(periods)} ticks)"
         )
     return periods.pop() if periods else 0
@@ -181,7 +181,7 @@ def _combine(controllers: tuple[Controller, ...], counts: tuple[int, ...] | None
             out = jax.vmap(fn, in_axes=tuple(_axes(in_batched)), axis_size=axis_size)(*args)
             return out, _all_batched(out)
 
-        def own_arms(k, fn, in_batched, params, state, obs, goal):
+        def own_update(k, fn, in_batched, params, state, obs, goal):
             """Controller k's ``fn`` (its step or slow step) on its own arms."""
             (_, sub_b), state_b, obs_b, goal_b = in_batched
             c = controllers[k]
@@ -200,7 +200,7 @@ def _combine(controllers: tuple[Controller, ...], counts: tuple[int, ...] | None
             state_b = in_batched[1]
             states, taus = [], []
             for k, c in enumerate(controllers):
-                s, tau = own_arms(k, c.step, in_batched, params, state, obs, goal)
+                s, tau = own_update(k, c.step, in_batched, params, state, obs, goal)
                 states.append(_updated(state[k], state_b[k], s, offsets[k], axis_size))
                 taus.append(tau)
             out = (tuple(states), jnp.concatenate(taus))
@@ -213,7 +213,7 @@ def _combine(controllers: tuple[Controller, ...], counts: tuple[int, ...] | None
             state_b = in_batched[1]
             states = [_batched(s, b, axis_size) for s, b in zip(state, state_b, strict=True)]
             for k in slow:
-                s = own_arms(k, controllers[k].slow_step, in_batched, params, state, obs, goal)
+                s = own_update(k, controllers[k].slow_step, in_batched, params, state, obs, goal)
                 states[k] = _updated(state[k], state_b[k], s, offsets[k], axis_size)
             out = tuple(states)
             return out, _all_batched(out)
