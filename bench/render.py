@@ -29,7 +29,8 @@ Per benchmark, the latest result on each device kind: the card is named in every
 (`CPU` is the project's 2-core x86 VM, float64; the GPUs are one NVIDIA H100 80GB HBM3 or
 one NVIDIA H200, float32; GPU results dated up to 2026-12-21 multiplied float32 matrices in
 TF32, XLA's default on those cards then, where `maic_jax/precision.py` now asks for full
-float32), its command is under the table, and a ratio (`x ...`) is always
+float32 but in the MVAE's image decoder, which multiplies in TF32 by default,
+`mvae.Model.image_precision`), its command is under the table, and a ratio (`x ...`) is always
 against a baseline measured in the same run on the same host, never across runs. The
 closed-loop baseline is C MuJoCo stepping the same C model one arm at a time in a Python
 loop with the AIC written in numpy. Timings on the CPU vary by about 1.5x between runs, so
@@ -175,6 +176,24 @@ def _rows_vae(res):
             "visual update ms": b.get("slow_step_ms"),
             "visual update, TF32 ms": b.get("slow_step_tf32_ms"),
             "TF32 drive rel. diff (max)": b.get("tf32_drive_rel_err"),
+            "TF32 drive rel. diff (median)": b.get("tf32_drive_rel_err_median"),
+        }
+
+
+def _rows_vae_tf32(res):
+    d = res.get("drive", {})
+    yield {
+        "what": f"visual drive, {d.get('batch')} arms",
+        "rel. diff (median)": d.get("rel_err_median"),
+        "rel. diff (max)": d.get("rel_err_max"),
+    }
+    for r in res.get("rows", []):
+        yield {
+            "what": f"{r['experiment']} {r['metric']}, {res.get('arms_per_cell')} arms",
+            "float32 mean": r.get("exact_mean"),
+            "TF32 mean": r.get("tf32_mean"),
+            "largest arm diff": r.get("max_abs_diff"),
+            "rel. diff (max)": r.get("max_rel_diff"),
         }
 
 
@@ -383,6 +402,7 @@ ROWS: dict[str, Callable] = {
     "sweeps": _rows_sweeps,
     "table": _rows_table,
     "vae": _rows_vae,
+    "vae_tf32": _rows_vae_tf32,
     "xla_flags": _rows_xla_flags,
 }
 

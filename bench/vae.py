@@ -4,7 +4,8 @@ and batched closed-loop throughput with in-loop images.
 Figures (median of warm, jitted calls, one arm):
 
 - ``fast_step_us``: the 1 kHz tick (joint-space belief flow through g_q, action).
-- ``slow_step_us``: the camera-rate update (VJP of the 128x128 image decoder g_v);
+- ``slow_step_us``: the camera-rate update (VJP of the 128x128 image decoder g_v, in the
+  MVAE's default ``image_precision``);
   ``slow_step_subpixel_us`` / ``slow_step_dilated_us``: the same with each form of the
   decoder's transposed convs (``mvae.UPCONV_METHODS``; the default picks one per backend);
   ``*_fixed_params_us``: params baked into the compiled function (a deployed loop);
@@ -19,12 +20,12 @@ Figures (median of warm, jitted calls, one arm):
 
 - ``batched`` (``--batches=B,..``), per batch of B arms (the reproduction runs 1,024 arms of
   MAIC-VAE for its four-experiment group, 256 for the inertial one): ``camera_ms`` (B frames),
-  ``fast_step_ms``, ``slow_step_ms`` (float32 products: the precision policy's
-  ``"highest"``), ``slow_step_tf32_ms`` (the same update traced under TF32 products, inputs
-  rounded to a 10-bit mantissa on NVIDIA cards) and ``tf32_drive_rel_err``, the largest
-  relative difference of an arm's visual drive (the update's output) between the two; with
-  ``slow_every`` these say how a rollout tick's time splits between the camera, the
-  decoder's VJP and the 1 kHz step, and what TF32 would change.
+  ``fast_step_ms``, ``slow_step_ms`` (the decoder's products in full float32:
+  ``mvae.Model.image_precision = "highest"``), ``slow_step_tf32_ms`` (in TF32, the default:
+  inputs rounded to a 10-bit mantissa on NVIDIA cards) and ``tf32_drive_rel_err`` (and
+  ``_median``), the largest (median) relative difference of an arm's visual drive (the
+  update's output) between the two; with ``slow_every`` these say how a rollout tick's time
+  splits between the camera, the decoder's VJP and the 1 kHz step, and what TF32 changes.
 
 Baseline in the same run: the ablated controller (no image sense) in the same rollout.
 ``run(checkpoint=...)`` uses a given MVAE checkpoint (default: the controller's).
@@ -75,13 +76,21 @@ def _mjx_ray_camera(mj_model, size: int):
     return frame
 
 
-def _batched(params: mv.Params, cam, q, goal: Goal, b: int, n: int) -> dict:
-    """The camera, the 1 kHz step and the camera-rate update over ``b`` arms (module doc)."""
+def batch_inputs(params: mv.Params, cam, q, b: int) -> tuple:
+    """``b`` arms at ``q`` plus 0.05 rad of seeded noise: (their frames' function, the
+    readings with their frames, states fitted to them by ``maic_vae.init``)."""
     dtype = q.dtype
     qs = q + 0.05 * jax.random.normal(jax.random.PRNGKey(1), (b, 7), dtype)
     frames = jax.jit(jax.vmap(cam))
     obs = Obs(q=qs, dq=jnp.zeros_like(qs), image=frames(qs).astype(dtype))
     states = jax.jit(jax.vmap(mv.init, in_axes=(None, 0)))(params, obs)
+    return frames, obs, states
+
+
+def _batched(params: mv.Params, cam, q, goal: Goal, b: int, n: int) -> dict:
+    """The camera, the 1 kHz step and the camera-rate update over ``b`` arms (module doc)."""
+    frames, obs, states = batch_inputs(params, cam, q, b)
+    qs = obs.q
     axes = (None, 0, 0, None)
 
     def ms(f, *args):
@@ -90,13 +99,12 @@ def _batched(params: mv.Params, cam, q, goal: Goal, b: int, n: int) -> dict:
     row = {"camera_ms": ms(frames, qs)}
     row["fast_step_ms"] = ms(jax.jit(jax.vmap(mv.step, in_axes=axes)), params, states, obs, goal)
     slow = jax.jit(jax.vmap(mv.slow_step, in_axes=axes))
-    row["slow_step_ms"] = ms(slow, params, states, obs, goal)
-    hi = slow(params, states, obs, goal).drive
-    # traced and called inside the context: the precision is part of the trace
-    with jax.default_matmul_precision("tensorfloat32"):
-        slow_tf32 = jax.jit(jax.vmap(mv.slow_step, in_axes=axes))
-        row["slow_step_tf32_ms"] = ms(slow_tf32, params, states, obs, goal)
-        tf = slow_tf32(params, states, obs, goal).drive
+    drives = {}
+    for key, prec in (("slow_step_ms", "highest"), ("slow_step_tf32_ms", "tensorfloat32")):
+        p = params._replace(model=params.model.replace(image_precision=prec))
+        row[key] = ms(slow, p, states, obs, goal)
+        drives[prec] = slow(p, states, obs, goal).drive
+    hi, tf = drives["highest"], drives["tensorfloat32"]
     err = jnp.linalg.norm(tf - hi, axis=-1) / jnp.maximum(jnp.linalg.norm(hi, axis=-1), 1e-30)
     row["tf32_drive_rel_err"] = float(jnp.max(err))
     row["tf32_drive_rel_err_median"] = float(jnp.median(err))

@@ -13,6 +13,10 @@ a sum of terms of size ~20 that cancel to ~0.3 m, comes out 0.6-1.1 m wrong at t
 goals (TF32 rounding emulated in numpy; on an H200, MAIC-GP's end-effector reconstruction
 error was 0.57 m against 7 mm in float64 on the CPU). ``MAIC_JAX_MATMUL`` overrides it (e.g.
 ``default`` for TF32 where a benchmark wants it).
+
+One exception, set on the model rather than here: the MVAE's image decoder multiplies in
+TF32 (``mvae.Model.image_precision``), where it makes MAIC-VAE's camera-rate update 2.5x
+faster on an H100 and changes the visual drive by a median 0.2 %; see there.
 """
 
 from __future__ import annotations

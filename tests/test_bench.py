@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from bench.common import kernels_per_run
 
@@ -276,3 +277,24 @@ def test_the_committed_benchmarks_page_is_what_the_committed_results_render_to(t
     )
     # the committed plot is not compared: its bytes depend on the matplotlib and FreeType
     # versions installed, which pyproject.toml does not pin
+
+
+def test_tf32_emulation_rounds_the_products_inputs_and_nothing_else():
+    from bench.vae_tf32 import tf32_emulated, to_tf32
+
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    a = jax.random.normal(k1, (8, 16), jnp.float32)
+    b = jax.random.normal(k2, (16, 4), jnp.float32)
+
+    def f(a, b):
+        return {"prod": jnp.tanh(a) @ b, "sum": a.sum() + 1e-4}
+
+    exact, emulated = f(a, b), jax.jit(tf32_emulated(f))(a, b)
+    expect = to_tf32(jnp.tanh(a)) @ to_tf32(b)
+    np.testing.assert_allclose(emulated["prod"], expect, rtol=1e-6)
+    err = float(jnp.max(jnp.abs(emulated["prod"] - exact["prod"])))
+    assert 1e-5 < err < 1e-2  # TF32 rounding: ~2^-11 relative per input
+    np.testing.assert_array_equal(emulated["sum"], exact["sum"])  # no product: untouched
+    # a product inside a call (jnp functions trace to nested jits) is rounded too
+    g = jax.jit(tf32_emulated(lambda a, b: jax.jit(jnp.matmul)(a, b)))
+    np.testing.assert_allclose(g(a, b), to_tf32(a) @ to_tf32(b), rtol=1e-6)

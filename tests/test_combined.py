@@ -225,3 +225,62 @@ def test_a_cell_is_resumed_only_from_the_rollout_it_would_run_in():
     assert sorted(kept) == [("ic", "inertial"), ("ic", "vanilla"), ("maic-vae", "vanilla")]
     alone = run.resumable(done, ["vanilla", "inertial"], quick=True, params=params, combine=False)
     assert sorted(alone) == [("aic", "vanilla"), ("ic", "inertial"), ("maic-vae", "vanilla")]
+
+
+def test_run_gate_holds_runs_until_each_holder_has_released_it():
+    gate, passed = run.RunGate([1, 2]), []
+    waiter = threading.Thread(target=lambda: (gate.wait(), passed.append(True)))
+    waiter.start()
+    gate.release(1)
+    gate.release(1)  # twice: still held by 2
+    gate.release(7)  # a key that holds nothing
+    waiter.join(timeout=0.2)
+    assert passed == []
+    gate.release(2)
+    waiter.join(timeout=10)
+    assert passed == [True]
+    run.RunGate().wait()  # no holders: open at once
+
+
+@pytest.mark.parametrize("backend", ["gpu", "cpu"])
+def test_on_a_gpu_autotuned_rollouts_build_first_and_hold_the_runs(monkeypatch, backend):
+    """_run_cells' schedule with the rollouts themselves replaced by a recorder: on a GPU
+    MAIC-VAE's rollouts (compiled with the autotuners) build first, the bottle's group
+    first, and no rollout runs before both have compiled; on the CPU nothing waits."""
+    events, lock = [], threading.Lock()
+
+    def note(*what):
+        with lock:
+            events.append(what)
+
+    def fake_run_group(ctrls, ps, group, *, turns, **kw):
+        names = "+".join(c.name for c in ctrls)
+        where = "inertial" if group[0].bottle is not None else "4exp"
+        with turns.build_lock:
+            note("build", names, where)
+            time.sleep(0.02)
+        time.sleep(0.5 if "maic-vae" in names else 0.01)  # the autotuned compile is slower
+        note("compiled", names, where)
+        turns.gate.release(turns.key)
+        turns.gate.wait()
+        note("run", names, where)
+        return {}
+
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    monkeypatch.setattr(run, "run_group", fake_run_group)
+    names = ["ic", "aic", "maic-vae"]
+    exps = ["vanilla", "inertial", "human"]
+    run._run_cells(
+        [(c, e) for c in names for e in exps], quick=True, n_arms=1, seed=0, duration_s=None,
+        ranges=None, workers=4, params={n: None for n in names}, on_cells=lambda *a: None,
+        combine=True,
+    )  # fmt: skip
+    builds = [e[1:] for e in events if e[0] == "build"]
+    vae_compiled = max(i for i, e in enumerate(events) if e[:2] == ("compiled", "maic-vae"))
+    first_run = min(i for i, e in enumerate(events) if e[0] == "run")
+    if backend == "gpu":
+        assert builds[:2] == [("maic-vae", "inertial"), ("maic-vae", "4exp")]
+        assert first_run > vae_compiled
+    else:  # longest first: the camera's rollouts, then the larger groups; no gate
+        assert builds[0] == ("maic-vae", "4exp")
+        assert first_run < vae_compiled

@@ -4,6 +4,8 @@ ablation drops the image terms; bad readings are held; bad params are refused.""
 
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -121,6 +123,26 @@ def test_float32_image_decoder_agrees_with_float64(model):
     np.testing.assert_allclose(b.image_err, a.image_err, rtol=1e-5)
     with pytest.raises(ValueError, match="image_dtype must be one of"):
         mvae.decode_image(model.replace(image_dtype="int8"), z)
+
+
+def _product_precisions(model, z) -> set[str]:
+    """The precisions of the products in g_v's VJP (forward and transposed), as traced."""
+
+    def pulled(z):
+        g, pullback = jax.vjp(lambda z: mvae.decode_image(model, z), z)
+        return pullback(g)[0]
+
+    text = str(jax.make_jaxpr(pulled)(z))
+    return set(re.findall(r"precision=\(?(Precision\.\w+|None)", text))
+
+
+def test_the_image_decoder_computes_in_its_image_precision(model):
+    z = jnp.zeros(model.cfg.latent)
+    # TF32 by default, in the decoder's VJP as in its forward (Precision.HIGH is TF32)
+    assert _product_precisions(model, z) == {"Precision.HIGH"}
+    assert _product_precisions(model.replace(image_precision="highest"), z) == {"Precision.HIGHEST"}
+    with pytest.raises(ValueError, match="image_precision must be one of"):
+        mvae.decode_image(model.replace(image_precision="fp8"), z)
 
 
 def test_ablation_removes_the_image_terms(model):

@@ -448,6 +448,14 @@ def _mvae_lines(run: Mapping) -> list[str]:
     ]
 
 
+def _image_precision_text(config: Mapping, cells: Cells) -> str:
+    """Where the MVAE's image decoder multiplied in TF32 (an accelerator's configuration
+    records it), the words that say so; else nothing."""
+    if config.get("mvae_image_precision") != "tensorfloat32" or "maic-vae" not in cells:
+        return ""
+    return " (MAIC-VAE's image decoder in TF32 products, `mvae.Model.image_precision`)"
+
+
 def _invocation_lines(run: Mapping) -> list[str]:
     """The invocations that ran this folder's cells (reruns that only rewrote the report are
     counted)."""
@@ -508,7 +516,8 @@ def report_markdown(
         "",
         f"- Command: `{run['command']}`",
         f"- Device: {run['device']}; JAX {config['jax']} ({config['backend']}), "
-        f"{config['precision']}; maic_jax {config['maic_jax']}",
+        f"{config['precision']}{_image_precision_text(config, cells)}; "
+        f"maic_jax {config['maic_jax']}",
         *_mvae_lines(run),
         f"- Arms per cell: {n} (arm 0: the nominal experiment, the arm of "
         f"`maic table --arms 1 --seed {config['seed']}`; arms 1..{n - 1}: drawn, see below); "

@@ -46,9 +46,10 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -178,6 +179,7 @@ def run_config(
 
     import maic_jax
     from maic_jax import scenarios as scen
+    from maic_jax.senses import mvae
 
     extra = {}
     if jax.default_backend() != "cpu":  # XLA's CPU products are full precision whatever it says
@@ -187,6 +189,8 @@ def run_config(
         # then sets the cells' rounding
         extra["bottle_solver"] = [scen.BOTTLE_SOLVER_ITERATIONS, scen.BOTTLE_SOLVER_LS_ITERATIONS]
         extra["autotune"] = autotune
+        # the products of the MVAE's image decoder (TF32 by default, mvae.Model)
+        extra["mvae_image_precision"] = mvae.DEFAULT_IMAGE_PRECISION
         extra["combine"] = bool(combine)
         if combine:  # which controllers share a rollout sets their cells' rounding too
             from maic_jax import controllers as registry
@@ -542,8 +546,8 @@ def compiler_options(controller, autotune: str = "auto") -> dict[str, object]:
     which run several times slower without them (``docs/performance.md``), while the other
     rollouts' products are small and latency-bound, and their candidates cost the compile
     minutes (MAIC-GP's inertial rollout on an H100: 228 s with them, 17 s without;
-    ``bench/results/reproduce_256-gpu.json``, ``reproduce_256_autotune-gpu.json``). The CPU
-    has no autotuners: no options.
+    ``bench/results/reproduce_256_separate-gpu.json``, ``reproduce_256_autotune-gpu.json``).
+    The CPU has no autotuners: no options.
 
     Args:
         controller: the :class:`~maic_jax.types.Controller`.
@@ -620,6 +624,41 @@ class InTurn:
         with self._cond:
             self._serving += 1
             self._cond.notify_all()
+
+
+class RunGate:
+    """Holds every rollout's run until its holders (job keys) have all released it: the
+    rollouts whose compiles need the device (see :func:`_run_cells`) release it once
+    compiled, and the others wait for them. Releasing twice, or a key that holds nothing,
+    changes nothing, so a job can release it again when it ends, however it ends."""
+
+    def __init__(self, holders: Iterable[int] = ()) -> None:
+        self._cond = threading.Condition()
+        self._holders = set(holders)
+
+    def release(self, key: int) -> None:
+        """Let go of the gate for ``key``.
+
+        Args:
+            key: the job that no longer holds the runs back.
+        """
+        with self._cond:
+            self._holders.discard(key)
+            self._cond.notify_all()
+
+    def wait(self) -> None:
+        """Block until no holder is left (at once when none ever was)."""
+        with self._cond:
+            self._cond.wait_for(lambda: not self._holders)
+
+
+class Turns(NamedTuple):
+    """How one rollout of :func:`_run_cells` takes its turns: it builds holding
+    ``build_lock``, then releases ``gate`` for ``key`` and waits on it before it runs."""
+
+    build_lock: InTurn
+    gate: RunGate
+    key: int
 
 
 class GroupRollout(NamedTuple):
@@ -727,7 +766,7 @@ def run_group(
     ranges: DrawRanges,
     autotune: str = "auto",
     compile_once: CompileOnce | None = None,
-    build_lock: InTurn | None = None,
+    turns: Turns | None = None,
 ) -> dict[tuple[str, str], Cell]:
     """Run the cells of some controllers on experiments of one plant structure, one batch.
 
@@ -748,7 +787,8 @@ def run_group(
         ranges: the draw ranges.
         autotune: the :data:`AUTOTUNE` policy (:func:`compiler_options`).
         compile_once: shares compiled programs with other groups (None: compile here).
-        build_lock: held while drawing, tracing and lowering (None: no lock); see
+        turns: the build lock held while drawing, tracing and lowering, and the gate
+            released once compiled and waited on before the run (None: neither); see
             :func:`_run_cells`.
 
     Returns:
@@ -760,7 +800,7 @@ def run_group(
     from maic_jax.controllers import combined
 
     controllers, params = list(controllers), list(params)
-    with build_lock or contextlib.nullcontext():
+    with turns.build_lock if turns else contextlib.nullcontext():
         t0 = time.perf_counter()  # the build's own time, not the wait for the lock
         g = lower_group(
             controllers, params, scs, n_arms=n_arms, seed=seed, duration_s=duration_s,
@@ -770,9 +810,13 @@ def run_group(
     options = compiler_options(g.controller, autotune)
     compiled = (compile_once or CompileOnce())(g.lowered, options)
     t2 = time.perf_counter()
-    res = jax.device_get(compiled(*g.args)._replace(final_ctrl=None))
+    if turns:  # the wait, like the build lock's, is in none of the seconds
+        turns.gate.release(turns.key)
+        turns.gate.wait()
     t3 = time.perf_counter()
-    seconds = {"build": t1 - t0, "compile": t2 - t1, "run": t3 - t2}
+    res = jax.device_get(compiled(*g.args)._replace(final_ctrl=None))
+    t4 = time.perf_counter()
+    seconds = {"build": t1 - t0, "compile": t2 - t1, "run": t4 - t3}
     group = tuple(sc.name for sc in scs)
     names = tuple(c.name for c in controllers)
     out = {}
@@ -935,42 +979,61 @@ def _run_cells(
     the GIL, so builds side by side only share it and all end late, while one at a time the
     first job's build ends after its own time and its compile (which releases the GIL)
     overlaps the next builds; the first rollout starts sooner, and the device (or the
-    cores) idle less at the start."""
+    cores) idle less at the start.
+
+    On an accelerator the rollouts' runs take turns on the one device, and a compile with
+    XLA:GPU's autotuners (MAIC-VAE's, :func:`compiler_options`) times its candidate kernels
+    on it, behind whatever runs there: on an H100 MAIC-VAE's inertial program compiled in
+    269 s while the combined rollouts ran, ending as the card freed, and its four-experiment
+    program started ~20 s after the card had emptied (``reproduce_256_sliced-gpu.json``). So
+    the autotuned rollouts start first and the other rollouts' runs wait until those that
+    started with them have compiled (:class:`RunGate`): then the card idles at the start
+    only, while they compile, and never at the end."""
     jobs = plan_jobs(pending, quick=quick, params=params, combine=combine)
     compile_once = CompileOnce()
     build_lock = InTurn()
 
-    def job(ctrls, ps, group):
-        t0 = time.perf_counter()
-        cells = run_group(
-            ctrls, ps, group, n_arms=n_arms, seed=seed, duration_s=duration_s, ranges=ranges,
-            autotune=autotune, compile_once=compile_once, build_lock=build_lock,
-        )  # fmt: skip
-        return cells, time.perf_counter() - t0
+    def autotuned(i: int) -> bool:  # compiled with XLA:GPU's autotuners (no options off)
+        senses = tuple(s for c in jobs[i][0] for s in c.senses)
+        return on_gpu and not compiler_options(SimpleNamespace(senses=senses), autotune)
+
+    def order(i: int) -> tuple:
+        """On the CPU longest first, so that no core idles at the end: the image controllers,
+        then the bigger groups (time goes with arms). On an accelerator the autotuned
+        rollouts first (see above), then the others, the bottle's group first in each (of
+        MAIC-VAE's programs the bottle's took the longer to compile on an H100, 50 s against
+        39 s, ``reproduce_rollouts-gpu.json``, and the gate opens when both are done)."""
+        ctrls, _, group = jobs[i]
+        bottle = any(sc.bottle is not None for sc in group)
+        if on_cpu:
+            image = any("image" in c.senses for c in ctrls)
+            return (not image, -len(group) * len(ctrls), i)
+        return (not autotuned(i), not bottle, i)
 
     import jax
 
     on_cpu = jax.default_backend() == "cpu"
+    on_gpu = jax.default_backend() == "gpu"
+    started = sorted(range(len(jobs)), key=order)
+    # the jobs that start at once: later ones would wait for a worker the gate holds
+    gate = RunGate(i for i in started[: max(1, workers)] if autotuned(i))
 
-    def order(i):
-        """On the CPU longest first, so that no core idles at the end: the image controllers,
-        then the bigger groups (time goes with arms). On an accelerator the rollouts take
-        turns on the one device, so the end does not idle it but the start does, until the
-        first program is compiled: the rollouts without the camera first (compiled without
-        the autotuners: the six one-rate controllers side by side built and compiled in
-        53-58 s alone on an H100, MAIC-VAE's rollout in 87 s,
-        ``bench/results/reproduce_rollouts_every-gpu.json``), the bottle's group first among
-        them (the shorter build)."""
-        ctrls, _, group = jobs[i]
-        image = any("image" in c.senses for c in ctrls)
-        bottle = any(sc.bottle is not None for sc in group)
-        if on_cpu:
-            return (not image, -len(group) * len(ctrls), i)
-        return (image, not bottle, i)
+    def job(i: int):
+        ctrls, ps, group = jobs[i]
+        t0 = time.perf_counter()
+        try:
+            cells = run_group(
+                ctrls, ps, group, n_arms=n_arms, seed=seed, duration_s=duration_s,
+                ranges=ranges, autotune=autotune, compile_once=compile_once,
+                turns=Turns(build_lock, gate, i),
+            )  # fmt: skip
+        finally:  # a job that fails before its compile holds no run back
+            gate.release(i)
+        return cells, time.perf_counter() - t0
 
     pool = ThreadPoolExecutor(max_workers=max(1, workers))
     try:
-        futures = {pool.submit(job, *jobs[i]): i for i in sorted(range(len(jobs)), key=order)}
+        futures = {pool.submit(job, i): i for i in started}
         for fut in as_completed(futures):
             cells, seconds = fut.result()
             on_cells(cells, seconds)
@@ -1036,7 +1099,9 @@ def default_workers() -> int:
     cores), 4 on an accelerator. There the programs' runs take turns on the card, so more
     at once only hide compiles behind runs, while with 8 at once the concurrent tracing and
     compiles slowed each compile about 16-fold (319 s against 19.8 s alone on an H100,
-    ``docs/performance.md``). 4 is not yet timed against other counts.
+    ``docs/performance.md``). With the defaults a reproduction on a GPU is four rollouts
+    (``plan_jobs``), all at once with 4: 439 s for 256 arms a cell on an H100
+    (``bench/results/reproduce_256-gpu.json``); other counts are not timed with them.
 
     Returns:
         The number of worker threads.

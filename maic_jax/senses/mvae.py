@@ -36,6 +36,7 @@ checkpoint is only valid for the loss and data fingerprint it was trained with.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -157,6 +158,12 @@ _PHASES = ((0, (1, 0)), (1, (0, 1)))
 #: sub-pixel form is the faster (``bench/results/vae-gpu.json``, ``vae-cpu.json``).
 UPCONV_METHODS = ("auto", "subpixel", "dilated")
 IMAGE_DTYPES = ("float32", "float64", None)  # Model.image_dtype; None: follow z
+#: Model.image_precision: the products of g_v (and of its VJP) on an NVIDIA card:
+#: ``"tensorfloat32"``, their float32 inputs rounded to TF32 (10-bit mantissa) with float32
+#: sums, or ``"highest"``, full float32; None: JAX's default in force (the precision policy's,
+#: :mod:`maic_jax.precision`). A CPU computes every float32 product in full whatever is asked.
+IMAGE_PRECISIONS = ("tensorfloat32", "highest", None)
+DEFAULT_IMAGE_PRECISION = "tensorfloat32"
 
 
 def upsample_conv(
@@ -364,6 +371,15 @@ class Model:
       float32, is the precision the weights were trained in. Under x64 on a CPU it makes
       the camera-rate update 1.5x faster than float64 (4.6 against 6.9 ms on the 2-core CPU);
       the image differs from a float64 decode by about 1e-7.
+    - ``image_precision``: the matrix products' precision in g_v and its VJP
+      (:data:`IMAGE_PRECISIONS`). The default, TF32, makes MAIC-VAE's camera-rate update
+      2.5x faster on an H100 (12.95 against 32.4 ms for 1,024 arms,
+      ``bench/results/vae_full_batched-gpu.json``), while the visual drive it computes
+      differs from full float32 by a median 0.2 % over those arms (the largest 15 %);
+      in closed loop an arm's goal RMSE moved by at most 0.1 %
+      (MAIC-VAE, 4 arms on vanilla and human, the quick protocol, TF32 emulated on the CPU:
+      ``python -m bench --only vae_tf32``). The GP's products, which TF32 breaks, stay full
+      float32 (:mod:`maic_jax.precision`).
     """
 
     cfg: Config = struct.field(pytree_node=False)
@@ -371,6 +387,7 @@ class Model:
     stats: Stats
     upconv: str = struct.field(pytree_node=False, default="auto")
     image_dtype: str | None = struct.field(pytree_node=False, default="float32")
+    image_precision: str | None = struct.field(pytree_node=False, default=DEFAULT_IMAGE_PRECISION)
 
     @property
     def net(self) -> MVAE:
@@ -422,16 +439,28 @@ def decode_image(model: Model, z: Float[Array, " latent"]) -> Float[Array, "H W"
         (H, W) grey image in [0, 1].
 
     Raises:
-        ValueError: an unknown ``model.image_dtype``.
+        ValueError: an unknown ``model.image_dtype`` or ``model.image_precision``.
     """
     if model.image_dtype not in IMAGE_DTYPES:
         raise ValueError(
             f"mvae: image_dtype must be one of {IMAGE_DTYPES}, got {model.image_dtype!r}"
         )
+    if model.image_precision not in IMAGE_PRECISIONS:
+        raise ValueError(
+            f"mvae: image_precision must be one of {IMAGE_PRECISIONS}, got "
+            f"{model.image_precision!r}"
+        )
     dt = z.dtype if model.image_dtype is None else jnp.dtype(model.image_dtype)
     params = _cast(model.params, dt)
     off = model.stats.offset.astype(dt)
-    img = model.net.apply({"params": params}, z[None].astype(dt), off, method=MVAE.decode_image)
+    # the precision is set on each product as it is traced, and a VJP's transposed products
+    # keep their forward's: the decoder's backward pass computes in it too
+    with (
+        contextlib.nullcontext()
+        if model.image_precision is None
+        else (jax.default_matmul_precision(model.image_precision))
+    ):
+        img = model.net.apply({"params": params}, z[None].astype(dt), off, method=MVAE.decode_image)
     return img[0].astype(z.dtype)
 
 
