@@ -7,8 +7,10 @@ and float32 sums. A CPU has no TF32, so :func:`tf32_emulated` rewrites a functio
 every ``dot_general`` and ``conv_general_dilated`` gets its float32 operands rounded to
 TF32 (``lax.reduce_precision``, round to nearest) and computes the rest in full precision.
 It rounds the products of the decoder's VJP too (they are in the traced jaxpr), as the
-card does. The card's sums run in another order, which this does not imitate: what it
-measures is the rounding of the inputs, the larger part of TF32's error.
+card does. The card's sums run in another order, which this does not imitate: it measures
+the rounding of the inputs only. The rest computes as the CPU's precision policy has it
+(float64, the decoder in float32: ``mvae.Model.image_dtype``); XLA:CPU ignores the model's
+``image_precision``, so the unemulated run is the full-precision one.
 
 Figures (``bench/results/vae_tf32-cpu.json``):
 
@@ -16,7 +18,7 @@ Figures (``bench/results/vae_tf32-cpu.json``):
   batched rows (arms near HOME, belief fitted to the first frame), emulated against exact:
   the median and largest relative difference per arm, to set beside the card's own
   ``tf32_drive_rel_err`` (``vae_full_batched-gpu.json``);
-- ``cells``: the reproduction's cells of ``maic-vae`` run twice, exact and emulated (the
+- ``rows``: the reproduction's cells of ``maic-vae`` run twice, exact and emulated (the
   same arms, draws and seed, :func:`maic_jax.reproduce.run.run_group`): per experiment and
   phase, the mean RMSE over arms of both and the largest difference of one arm's RMSE.
 
