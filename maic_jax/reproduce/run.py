@@ -49,7 +49,6 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -561,8 +560,13 @@ def compiler_options(controller, autotune: str = "auto") -> dict[str, object]:
     _check_autotune(autotune)
     if jax.default_backend() != "gpu":
         return {}
-    off = autotune == "off" or (autotune == "auto" and "image" not in controller.senses)
-    return {"xla_gpu_autotune_level": 0} if off else {}
+    return {"xla_gpu_autotune_level": 0} if _autotuners_off(controller.senses, autotune) else {}
+
+
+def _autotuners_off(senses: Sequence[str], autotune: str) -> bool:
+    """Whether a rollout on ``senses`` compiles with XLA:GPU's autotuners off under the
+    :data:`AUTOTUNE` policy ``autotune`` (on a GPU; see :func:`compiler_options`)."""
+    return autotune == "off" or (autotune == "auto" and "image" not in senses)
 
 
 class CompileOnce:
@@ -993,9 +997,9 @@ def _run_cells(
     compile_once = CompileOnce()
     build_lock = InTurn()
 
-    def autotuned(i: int) -> bool:  # compiled with XLA:GPU's autotuners (no options off)
-        senses = tuple(s for c in jobs[i][0] for s in c.senses)
-        return on_gpu and not compiler_options(SimpleNamespace(senses=senses), autotune)
+    def autotuned(i: int) -> bool:  # compiled with XLA:GPU's autotuners
+        senses = [s for c in jobs[i][0] for s in c.senses]
+        return on_gpu and not _autotuners_off(senses, autotune)
 
     def order(i: int) -> tuple:
         """On the CPU longest first, so that no core idles at the end: the image controllers,
